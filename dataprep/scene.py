@@ -1,0 +1,168 @@
+"""A Mitsuba 3 scene for one scan, built once and reused for every view of it.
+
+Kernel compilation is the expensive part of a first render, so a :class:`RenderScene` is built
+once per scan (and film resolution); each view only moves the camera and the environment through
+``mi.traverse(...)`` + ``update()``, which keeps the compiled kernels (see ../shared/DESIGN.md).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .cameras import Camera
+from .hdri import Environment
+from .scan import Scan
+from .variant import mitsuba
+
+# Mitsuba's sensor frame is +x left, +y up, +z forward; ours (OpenCV) is +x right, +y down.
+OPENCV_TO_MITSUBA_SENSOR = np.diag([-1.0, -1.0, 1.0, 1.0])
+
+
+CREASE_ANGLE_DEG = 60.0  # faces meeting at a sharper angle keep separate normals (a box stays flat)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals, smoothed across UV seams but not across creases.
+
+    Vertices at equal positions (UV seams split them) share the normals of each other's faces
+    when those faces are within CREASE_ANGLE_DEG of the vertex's own faces, so seams do not show
+    in shading while the duplicated corners of a box keep flat faces.
+
+    Computed here in numpy (sequential np.add.at) rather than by Mitsuba, whose parallel
+    accumulation is not bit-identical from run to run (DESIGN.md), so renders are reproducible.
+    """
+    vertices = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64)
+    tri = vertices[faces]
+    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 x area
+    face_unit = face_n / np.maximum(np.linalg.norm(face_n, axis=1, keepdims=True), 1e-300)
+    corner_vertex, corner_face = faces.ravel(), np.repeat(np.arange(len(faces)), 3)
+    own = np.zeros_like(vertices)
+    np.add.at(own, corner_vertex, face_n[corner_face])
+    own /= np.maximum(np.linalg.norm(own, axis=1, keepdims=True), 1e-300)
+
+    _, group = np.unique(vertices, axis=0, return_inverse=True)
+    group = group.ravel()
+    # Pair every vertex with every face corner of its position group (usually just its own).
+    order = np.argsort(group[corner_vertex], kind="stable")
+    corner_group = group[corner_vertex][order]
+    start = np.searchsorted(corner_group, np.arange(group.max() + 1), side="left")
+    count = np.searchsorted(corner_group, np.arange(group.max() + 1), side="right") - start
+    per_vertex = count[group]
+    pair_vertex = np.repeat(np.arange(len(vertices)), per_vertex)
+    offsets = np.arange(per_vertex.sum()) - np.repeat(np.cumsum(per_vertex) - per_vertex, per_vertex)
+    pair_face = corner_face[order][np.repeat(start[group], per_vertex) + offsets]
+    keep = (face_unit[pair_face] * own[pair_vertex]).sum(axis=1) > np.cos(np.radians(CREASE_ANGLE_DEG))
+    acc = np.zeros_like(vertices)
+    np.add.at(acc, pair_vertex[keep], face_n[pair_face[keep]])
+    length = np.linalg.norm(acc, axis=1, keepdims=True)
+    return np.where(length > 0, acc / np.maximum(length, 1e-300), np.array([0.0, 0.0, 1.0]))
+
+
+def _albedo_texture(mi, scan: Scan) -> dict:
+    if scan.texture is not None and scan.uv is not None:
+        # raw=True: the array is already linear albedo; Mitsuba must not decode it as sRGB again.
+        return {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(scan.texture, np.float32)),
+                "raw": True, "filter_type": "bilinear", "wrap_mode": "repeat"}
+    if scan.vertex_colors is not None:
+        return {"type": "mesh_attribute", "name": "vertex_color"}
+    raise ValueError(f"scan {scan.scan_id} has no albedo")
+
+
+def build_mesh(mi, scan: Scan):
+    """The scan as a Mitsuba mesh built from arrays (no file loader, so no hidden v-flip)."""
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict({"type": "diffuse", "reflectance": _albedo_texture(mi, scan)})
+    has_uv = scan.uv is not None
+    mesh = mi.Mesh(scan.scan_id, len(scan.vertices), len(scan.faces), props,
+                   has_vertex_normals=True, has_vertex_texcoords=has_uv)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(np.asarray(scan.vertices, np.float32).ravel())
+    params["faces"] = mi.UInt32(np.asarray(scan.faces, np.uint32).ravel())
+    params["vertex_normals"] = mi.Float(vertex_normals(scan.vertices, scan.faces).astype(np.float32).ravel())
+    if has_uv:
+        # Mitsuba's texture lookups put v = 0 at the image's top row; ours (OBJ) at the bottom.
+        uv = np.column_stack([scan.uv[:, 0], 1.0 - scan.uv[:, 1]])
+        params["vertex_texcoords"] = mi.Float(uv.astype(np.float32).ravel())
+    if scan.vertex_colors is not None:
+        mesh.add_attribute("vertex_color", 3, mi.Float(np.asarray(scan.vertex_colors, np.float32).ravel()))
+    params.update()
+    return mesh
+
+
+def bounding_sphere(vertices: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre of the bounding box and the radius of the sphere around it that holds every vertex."""
+    centre = (vertices.min(axis=0) + vertices.max(axis=0)) / 2
+    return centre, float(np.linalg.norm(vertices - centre, axis=1).max())
+
+
+@dataclass
+class RenderScene:
+    """A loaded scene plus the handles needed to move its camera and environment."""
+
+    mi_scene: object
+    params: object             # mi.SceneParameters
+    camera_model: str
+    width: int
+    height: int
+    centre: np.ndarray         # bounding sphere of the scan, world units
+    radius: float
+    has_environment: bool
+    environment_rotation_deg: float = 0.0
+    environment_scale: float = 1.0
+
+    def set_camera(self, camera: Camera) -> None:
+        if (camera.model, camera.width, camera.height) != (self.camera_model, self.width, self.height):
+            raise ValueError(f"scene was built for a {self.width}x{self.height} {self.camera_model} camera, "
+                             f"got {camera.width}x{camera.height} {camera.model}; build a new scene")
+        mi = mitsuba()
+        pose = camera.cam_to_world @ OPENCV_TO_MITSUBA_SENSOR
+        if camera.model == "perspective":
+            self.params["sensor.x_fov"] = float(np.degrees(2 * np.arctan((camera.width / 2) / camera.K[0, 0])))
+            for axis, size, c in (("x", camera.width, camera.K[0, 2]), ("y", camera.height, camera.K[1, 2])):
+                # Mitsuba's offset is a fraction of the film size from the film centre, measured along
+                # its own sensor axes, which point the other way (x left, y up) from ours.
+                self.params[f"sensor.principal_point_offset_{axis}"] = float(-(c - (size - 1) / 2) / size)
+        else:
+            # Mitsuba's orthographic film spans [-1, 1] in camera x (aspect-corrected in y): scale it
+            # so that one pixel is 1 / fx scene units, as our K says.
+            pose = pose @ np.diag([camera.width / (2 * camera.K[0, 0]), camera.width / (2 * camera.K[0, 0]), 1, 1])
+        self.params["sensor.to_world"] = mi.Transform4f(pose.tolist())
+        self.params.update()
+
+    def set_environment(self, rotation_deg: float, scale: float) -> None:
+        """Rotate the environment about world +Y and set its radiance multiplier."""
+        if not self.has_environment:
+            raise ValueError("scene has no environment map")
+        mi = mitsuba()
+        self.params["env.to_world"] = mi.Transform4f().rotate([0, 1, 0], float(rotation_deg))
+        self.params["env.scale"] = float(scale)
+        self.params.update()
+        self.environment_rotation_deg, self.environment_scale = float(rotation_deg), float(scale)
+
+
+def build_scene(scan: Scan, camera: Camera, environment: Environment | None = None, *,
+                max_depth: int = 8, constant_radiance: float | None = None) -> RenderScene:
+    """One scan, one camera model/resolution, and either an HDRI or a constant environment."""
+    mi = mitsuba()
+    film = {"type": "hdrfilm", "width": camera.width, "height": camera.height, "pixel_format": "rgba",
+            # Box filter: each sample lands in its own pixel only, so alpha is the covered fraction.
+            "rfilter": {"type": "box"}}
+    sensor = {"type": camera.model, "film": film, "sampler": {"type": "independent"}}
+    if camera.model == "perspective":
+        sensor["fov_axis"] = "x"
+        sensor["fov"] = 45.0  # replaced by set_camera
+    scene = {"type": "scene", "scan": build_mesh(mi, scan), "sensor": sensor,
+             # hide_emitters: camera rays that miss return 0 radiance and 0 alpha (masked background).
+             "integrator": {"type": "path", "max_depth": max_depth, "hide_emitters": True}}
+    if environment is not None:
+        scene["env"] = {"type": "envmap", "bitmap": mi.Bitmap(environment.radiance), "scale": 1.0}
+    elif constant_radiance is not None:
+        scene["env"] = {"type": "constant", "radiance": {"type": "rgb", "value": float(constant_radiance)}}
+    centre, radius = bounding_sphere(np.asarray(scan.vertices, np.float64))
+    rs = RenderScene(mi.load_dict(scene), None, camera.model, camera.width, camera.height, centre, radius,
+                     has_environment=environment is not None)
+    rs.params = mi.traverse(rs.mi_scene)
+    rs.set_camera(camera)
+    return rs

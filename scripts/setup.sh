@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# Set up everything this project needs on a fresh Debian 12 machine (root, Python 3.11):
+# a libLLVM that Dr.Jit 1.5 accepts (Debian's default 15 crashes it), and a virtual
+# environment in .venv with the project installed in editable mode.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+have_llvm() {
+    local pattern
+    for pattern in '/usr/lib/*/libLLVM.so.1[6-9]*' '/usr/lib/*/libLLVM-1[6-9].so*' '/usr/lib/*/libLLVM.so.[2-9][0-9]*' \
+                   '/usr/lib/llvm-1[6-9]/lib/libLLVM*.so*' '/usr/lib/llvm-[2-9][0-9]/lib/libLLVM*.so*'; do
+        compgen -G "$pattern" >/dev/null && return 0
+    done
+    return 1
+}
+if ! have_llvm; then
+    if command -v apt-get >/dev/null; then
+        export DEBIAN_FRONTEND=noninteractive
+        apt-get install -y -qq libllvm19 >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq libllvm19; }
+    else
+        echo "setup: no libLLVM >= 16 and no apt-get; install LLVM 16+ and set DRJIT_LIBLLVM_PATH" >&2
+    fi
+fi
+
+PYTHON=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
+.venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
+.venv/bin/python -m pip install -q --disable-pip-version-check -e '.[test]' 2>&1 | grep -v "^WARNING: Location" || true
+.venv/bin/python -c "import dataprep.variant as v; mi = v.mitsuba(); print('setup: mitsuba', mi.__version__, 'variant', mi.variant())"
