@@ -15,6 +15,7 @@ import numpy as np
 
 from .cameras import Camera
 from .scene import RenderScene
+from .timing import Timings
 from .variant import mitsuba
 
 
@@ -39,18 +40,19 @@ def _intersect(rs: RenderScene, origins: np.ndarray, directions: np.ndarray, max
     return valid, position, normal, colour
 
 
-def observe(rs: RenderScene, camera: Camera) -> dict[str, np.ndarray]:
+def observe(rs: RenderScene, camera: Camera, timings: Timings | None = None) -> dict[str, np.ndarray]:
     """Mask and the six observation maps (schema layer names) for one camera, all (H, W, C)."""
+    timings = timings or Timings()
     rs.set_camera(camera)
     h, w = camera.height, camera.width
     origins, directions = camera.pixel_rays()
     if np.linalg.norm(camera.centre - rs.centre) <= rs.radius:
         raise ValueError("camera is inside the scan's bounding sphere; the inverted z-buffer needs it outside")
 
-    front = _intersect(rs, origins, directions, np.inf)
+    front = timings.measure("front_maps", _intersect, rs, origins, directions, np.inf)
     # Start each back ray beyond the bounding sphere on the same line, pointing back at the camera.
     far = np.linalg.norm(origins - rs.centre, axis=1) + rs.radius * 1.01 + 1e-3
-    back = _intersect(rs, origins + directions * far[:, None], -directions, far)
+    back = timings.measure("back_maps", _intersect, rs, origins + directions * far[:, None], -directions, far)
 
     mask = front[0]
     rotation = camera.cam_to_world[:3, :3]

@@ -1,0 +1,87 @@
+"""`dataprep` command line. Thin: parses arguments and calls library functions.
+
+    dataprep synth --out data/synth               # a synthetic person + HDRI
+    dataprep view --scan data/synth/scans/synth_person --hdri data/synth/hdri/synth_sky.exr --out out/v
+    dataprep demo --out out/demo                  # synth + 4 views + previews, end to end
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from .scan import ScanError
+from .views import ViewSettings, render_scan_file
+
+
+def _add_view_settings(p: argparse.ArgumentParser) -> None:
+    d = ViewSettings()
+    p.add_argument("--resolution", type=int, default=d.resolution, help="square image size in pixels")
+    p.add_argument("--camera", choices=("perspective", "orthographic"), default=d.camera)
+    p.add_argument("--fov", type=float, default=d.fov_deg, help="horizontal field of view, degrees")
+    p.add_argument("--pitch", type=float, default=d.pitch_deg, help="camera elevation, degrees")
+    p.add_argument("--spp", type=int, default=d.spp, help="samples per pixel of the shaded RGB")
+    p.add_argument("--seed", type=int, default=d.seed, help="base seed; view k uses seed + k")
+    p.add_argument("--max-faces", type=int, default=None, help="decimate the scan to this many faces")
+    p.add_argument("--views", type=int, default=4, help="number of views, evenly spaced in yaw from 0")
+
+
+def _settings(args) -> ViewSettings:
+    return ViewSettings(resolution=args.resolution, camera=args.camera, fov_deg=args.fov,
+                        pitch_deg=args.pitch, spp=args.spp, seed=args.seed, max_faces=args.max_faces)
+
+
+def _yaws(n: int) -> list[float]:
+    return [360.0 * k / n for k in range(n)]
+
+
+def _report(out: Path, timings, n: int) -> None:
+    per_call = {k: round(v, 4) for k, v in timings.per_call().items()}
+    print(json.dumps({"out": str(out), "views": n, "seconds_per_call": per_call}, indent=1))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="dataprep", description=__doc__.splitlines()[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    p = commands.add_parser("synth", help="write the procedural synthetic person and HDRI")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--seed", type=int, default=0)
+
+    p = commands.add_parser("view", help="render views of one scan under one HDRI into a folder")
+    p.add_argument("--scan", type=Path, required=True, help="scan folder or mesh file")
+    p.add_argument("--hdri", type=Path, default=None, help=".exr or .hdr; default: uniform white")
+    p.add_argument("--out", type=Path, required=True)
+    _add_view_settings(p)
+
+    p = commands.add_parser("demo", help="synth + view end to end on the bundled synthetic data")
+    p.add_argument("--out", type=Path, default=Path("out/demo"))
+    _add_view_settings(p)
+
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "synth":
+            from .synth import write_synth_inputs
+            scans, hdris = write_synth_inputs(args.out, seed=args.seed)
+            print(f"wrote {scans} and {hdris}")
+        elif args.command == "view":
+            timings = render_scan_file(args.scan, args.hdri, args.out, _yaws(args.views), _settings(args))
+            _report(args.out, timings, args.views)
+        elif args.command == "demo":
+            from .synth import write_synth_inputs
+            start = time.perf_counter()
+            scans, hdris = write_synth_inputs(args.out / "inputs")
+            timings = render_scan_file(scans / "synth_person", hdris / "synth_sky.exr", args.out / "examples",
+                                       _yaws(args.views), _settings(args))
+            _report(args.out / "examples", timings, args.views)
+            print(f"demo done in {time.perf_counter() - start:.1f} s; look at {args.out / 'examples'}/*.png")
+    except ScanError as error:
+        print(f"dataprep: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,72 @@
+"""One view of one scan under one environment -> one example (layers + metadata)."""
+from __future__ import annotations
+
+import platform
+from dataclasses import dataclass
+from importlib import metadata as importlib_metadata
+
+import numpy as np
+
+from . import schema
+from .cameras import Camera
+from .hdri import Environment
+from .observe import observe
+from .scan import Scan
+from .scene import RenderScene
+from .shade import shade
+from .timing import Timings
+from .variant import current as current_variant
+
+VERSIONED_PACKAGES = ("diffhuman-toolkit", "mitsuba", "drjit", "numpy", "trimesh", "pymeshlab", "OpenEXR")
+
+
+def software_versions() -> dict:
+    versions = {"python": platform.python_version(), "mitsuba_variant": current_variant()}
+    for name in VERSIONED_PACKAGES:
+        try:
+            versions[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
+@dataclass
+class Lighting:
+    """How the environment is applied to one view (recorded in the metadata)."""
+
+    rotation_deg: float = 0.0   # about world +Y
+    ev: float = 0.0             # stops on top of the HDRI's normalisation
+
+
+def render_example(rs: RenderScene, scan: Scan, environment: Environment | None, camera: Camera,
+                   lighting: Lighting, *, spp: int, seed: int, example_id: str,
+                   timings: Timings | None = None) -> tuple[dict, dict]:
+    """Render the shaded RGB and the observation set for one camera; returns (layers, metadata)."""
+    timings = timings or Timings()
+    scale = 1.0
+    if environment is not None:
+        scale = environment.scale_for(lighting.ev)
+        rs.set_environment(lighting.rotation_deg, scale)
+    maps = observe(rs, camera, timings)
+    rgba = timings.measure("shaded_rgb", shade, rs, camera, spp, seed)
+    layers = {"rgb": rgba, **maps}
+    meta = {
+        "schema_version": schema.SCHEMA_VERSION,
+        "example_id": example_id,
+        "camera": camera.to_json(),
+        "scan": {"id": scan.scan_id, "source": str(scan.source),
+                 "canonical_from_source": np.asarray(scan.transform).tolist(),
+                 "faces": int(len(scan.faces)), "vertices": int(len(scan.vertices)), "notes": list(scan.notes)},
+        "hdri": None if environment is None else {
+            "id": environment.hdri_id, "source": str(environment.source),
+            "rotation_deg": lighting.rotation_deg, "ev": lighting.ev,
+            "mean_luminance": environment.mean_luminance, "normalisation": environment.normalisation,
+            "scale": scale},
+        "seed": int(seed),
+        "render": {"spp": int(spp), "integrator": "path", "hide_emitters": True, "rfilter": "box",
+                   "geometry_maps": "one ray through each pixel centre; back = reversed ray from beyond "
+                                    "the bounding sphere (inverted z-buffer)"},
+        "background": {layer.name: layer.background for layer in schema.LAYERS},
+        "software": software_versions(),
+    }
+    return layers, meta

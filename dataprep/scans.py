@@ -1,0 +1,428 @@
+"""Find scans in a folder, load each into a `Scan`, and refuse the ones that cannot be used.
+
+Layout: every immediate subfolder of the scan root that holds a mesh (.obj, .ply, .glb,
+.gltf) directly, or a sidecar naming one, is one scan named after the folder; a mesh file lying directly in the root is one scan
+named after the file's stem. Dots in names become '_' (WebDataset splits keys at the first
+dot). A folder may hold a `scan.toml` sidecar with the keys `mesh`, `albedo`, `up`, `facing`
+and `unit` (see `read_sidecar`); `up`, `facing` and `unit` are not applied here but carried in
+`ScanSource` for `canonical.canonicalise`.
+
+Albedo, in order of precedence:
+1. the sidecar's `albedo` image (the mesh's UVs index it);
+2. the texture the file names: OBJ `map_Kd` in its MTL (Kd is ignored when a map is present,
+   as Blender does), PLY `comment TextureFile`, glTF `baseColorTexture` times
+   `baseColorFactor`; several materials are packed into one atlas by trimesh;
+3. one loose texture beside the mesh or in its `tex/` or `textures/` folder whose name
+   contains albedo, diffuse, basecolor, base_color, _dif or _texture (RenderPeople style);
+4. per-vertex colours (PLY/OBJ colours, glTF COLOR_0), or a constant glTF baseColorFactor.
+
+Colour encoding: 8-bit images and PLY/OBJ vertex colours are sRGB-encoded and decoded with
+`colour`; glTF COLOR_0 and baseColorFactor are linear by the glTF 2.0 specification. Alpha is
+dropped (a note records when it was not opaque).
+
+Geometry is returned in the file's own frame: glTF node transforms are applied (trimesh's
+`Scene.dump`), skins and morph targets are not, so a skinned glTF mesh comes in its bind pose
+(the stored positions under the node transform). UVs follow the OBJ convention (v = 0 at the
+image's bottom row); trimesh flips glTF's v on load and splits vertices at UV seams.
+"""
+from __future__ import annotations
+
+import json
+import re
+import struct
+import tomllib
+from collections import defaultdict
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from PIL import Image
+
+from .canonical import AXES, UNITS, rotation_to_canonical
+from .colour import decode_8bit_srgb, linear_to_srgb, srgb_to_linear
+from .scan import Scan, ScanError
+
+MESH_EXTS = (".obj", ".ply", ".glb", ".gltf")
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".tga", ".webp")
+ALBEDO_WORDS = ("albedo", "diffuse", "basecolor", "base_color", "_dif", "_texture")
+TEXTURE_DIRS = ("tex", "textures")
+SIDECAR = "scan.toml"
+SIDECAR_KEYS = ("mesh", "albedo", "up", "facing", "unit")
+
+
+@dataclass(frozen=True)
+class ScanSource:
+    """Where one scan lives and how to read it; `problem` is set when discovery already
+    knows the scan cannot be loaded (`load_scan` raises it), so one bad folder does not stop
+    the discovery of the others."""
+
+    scan_id: str
+    folder: Path
+    mesh: Path | None
+    albedo: Path | None = None
+    up: str = "+y"
+    facing: str = "+z"
+    unit: str = "auto"
+    sidecar: Path | None = None
+    texture_prefix: str = ""      # loose textures must start with this (a mesh loose in the root)
+    problem: ScanError | None = None
+
+    @property
+    def frame(self) -> dict:
+        """Keyword arguments for `canonical.canonicalise`."""
+        return {"up": self.up, "facing": self.facing, "unit": self.unit}
+
+
+def scan_id_for(name: str) -> str:
+    return name.replace(".", "_")
+
+
+def read_sidecar(path: Path) -> dict:
+    """Parse and check a scan.toml; ScanError naming the file and the key when it is wrong."""
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise ScanError(path, f"cannot read sidecar: {err}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ScanError(path, f"not valid TOML: {err}") from None
+    allowed = {"mesh": None, "albedo": None, "up": AXES, "facing": AXES, "unit": ("auto", *UNITS)}
+    for key, value in data.items():
+        if key not in allowed:
+            raise ScanError(path, f"unknown key {key!r} (allowed: {', '.join(SIDECAR_KEYS)})")
+        choices = allowed[key]
+        if not isinstance(value, str) or not value or (choices is not None and value not in choices):
+            want = "a file name" if choices is None else "one of " + ", ".join(choices)
+            raise ScanError(path, f"key {key!r}: {value!r} is not {want}")
+    try:
+        rotation_to_canonical(data.get("up", "+y"), data.get("facing", "+z"))
+    except ValueError as err:
+        raise ScanError(path, f"keys 'up' and 'facing': {err}") from None
+    return data
+
+
+def _meshes_in(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_EXTS)
+
+
+def _folder_source(folder: Path, mesh: Path | None = None) -> ScanSource:
+    """The scan a folder holds (`mesh` overrides what the folder would choose)."""
+    scan_id = scan_id_for(folder.name)
+    sidecar = folder / SIDECAR
+    try:
+        settings = read_sidecar(sidecar) if sidecar.is_file() else {}
+        if mesh is None and "mesh" in settings:
+            mesh = folder / settings["mesh"]
+        elif mesh is None:
+            found = _meshes_in(folder)
+            if len(found) != 1:
+                names = ", ".join(p.name for p in found)
+                raise ScanError(folder, f"ambiguous: several meshes ({names}); name one with "
+                                        f"mesh = \"...\" in {SIDECAR}" if found else
+                                "no mesh file (.obj, .ply, .glb, .gltf)")
+            mesh = found[0]
+    except ScanError as err:
+        return ScanSource(scan_id, folder, None, problem=err)
+    return ScanSource(scan_id, folder, mesh,
+                      albedo=folder / settings["albedo"] if "albedo" in settings else None,
+                      up=settings.get("up", "+y"), facing=settings.get("facing", "+z"),
+                      unit=settings.get("unit", "auto"),
+                      sidecar=sidecar if sidecar.is_file() else None)
+
+
+def discover_scans(root: Path) -> list[ScanSource]:
+    """One ScanSource per scan under `root`, sorted by scan_id (then path), never raising for
+    a single bad scan; ScanError only when `root` itself is not a folder."""
+    root = Path(root)
+    if not root.is_dir():
+        raise ScanError(root, "scan root is not a folder")
+    sources = []
+    for entry in sorted(root.iterdir()):
+        if entry.name.startswith((".", "__")):      # .git, __MACOSX and the like
+            continue
+        if entry.is_dir() and (_meshes_in(entry) or (entry / SIDECAR).is_file()):
+            sources.append(_folder_source(entry))
+        elif entry.is_file() and entry.suffix.lower() in MESH_EXTS:
+            sources.append(ScanSource(scan_id_for(entry.stem), root, entry, texture_prefix=entry.stem))
+    by_id = defaultdict(list)
+    for source in sources:
+        by_id[source.scan_id].append(source)
+    # Every holder of a shared id fails (not just the later ones), whatever the listing order.
+    shared = {i: ", ".join(str(s.mesh or s.folder) for s in g) for i, g in by_id.items() if len(g) > 1}
+    sources = [replace(s, problem=ScanError(s.mesh or s.folder, f"scan id {s.scan_id!r} is shared by "
+                                            f"{shared[s.scan_id]}; rename one"))
+               if s.scan_id in shared else s for s in sources]
+    return sorted(sources, key=lambda s: (s.scan_id, str(s.mesh or s.folder)))
+
+
+def source_for_path(path: Path) -> ScanSource:
+    """The ScanSource for a scan folder (as discovery would see it) or a mesh file; a mesh that
+    is its folder's only one (or the one its sidecar names) is that folder's scan."""
+    path = Path(path)
+    if path.is_dir():
+        return _folder_source(path)
+    if not path.is_file():
+        raise ScanError(path, "no such file or folder")
+    folder = path.parent
+    sidecar = folder / SIDECAR
+    named = read_sidecar(sidecar).get("mesh") if sidecar.is_file() else None
+    if named == path.name or (named is None and [p.name for p in _meshes_in(folder)] == [path.name]):
+        return _folder_source(folder, mesh=path)
+    return ScanSource(scan_id_for(path.stem), folder, path, texture_prefix=path.stem)
+
+
+def load_scan_path(path: Path) -> Scan:
+    """Load a scan from a folder or a mesh file (see `source_for_path`)."""
+    return load_scan(source_for_path(path))
+
+
+def load_scan(source: ScanSource) -> Scan:
+    """Read, check and convert one scan; any problem is one ScanError naming the file."""
+    if source.problem is not None:
+        raise source.problem
+    path = source.mesh
+    if not path.is_file():
+        raise ScanError(path, "mesh file not found")
+    fmt = path.suffix.lower().lstrip(".")
+    try:
+        named, notes = _named_textures(path, fmt)
+    except OSError as err:        # unreadable mesh or MTL (permissions, a folder named *.obj)
+        raise ScanError(err.filename or path, f"cannot read: {err.strerror or err}") from None
+    parts = _read_parts(path, fmt)
+    vertices, faces, uv, texture, colours, texture_source, albedo_notes = _albedo(source, parts, fmt, named)
+    if not np.isfinite(vertices).all():
+        bad = int((~np.isfinite(vertices)).any(axis=1).sum())
+        raise ScanError(path, f"{bad} vertices are NaN or infinite")
+    if uv is not None and not np.isfinite(uv).all():
+        raise ScanError(path, "UV coordinates are NaN or infinite")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise ScanError(path, "face indices out of range")
+    notes = [f"loaded {fmt.upper()} {path.name}: {len(vertices)} vertices, {len(faces)} faces",
+             *notes, *albedo_notes]
+    return Scan(scan_id=source.scan_id, source=path, vertices=vertices, faces=faces, uv=uv,
+                texture=texture, vertex_colors=colours, texture_source=texture_source, notes=notes)
+
+
+def _read_parts(path: Path, fmt: str) -> list[trimesh.Trimesh]:
+    try:
+        # process=False: merging vertices would weld UV seams and reorder what the file says.
+        scene = trimesh.load_scene(str(path), file_type=fmt, process=False)
+        parts = [g for g in scene.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+    except Exception as err:      # trimesh raises anything from ValueError to KeyError
+        raise ScanError(path, f"cannot read mesh ({type(err).__name__}: {err})") from None
+    if not parts:
+        raise ScanError(path, "empty mesh: no triangles")
+    return parts
+
+
+def _named_textures(path: Path, fmt: str) -> tuple[list[Path], list[str]]:
+    """Texture files the mesh file itself names, each checked to exist (trimesh only logs a
+    warning for a missing one and carries on without it)."""
+    notes, found = [], []
+    if fmt == "obj":
+        data = path.read_bytes()
+        for match in re.finditer(rb"^[ \t]*mtllib[ \t]+(.+?)[ \t]*\r?$", data, re.M):
+            mtl = _existing(path.parent, match.group(1).decode("utf-8", "replace"))
+            if mtl is None:
+                notes.append(f"material library {match.group(1).decode('utf-8', 'replace')} not found")
+                continue
+            for line in mtl.read_text(encoding="utf-8", errors="replace").splitlines():
+                words = line.split()
+                if len(words) > 1 and words[0].lower() == "map_kd":
+                    tex = _existing(mtl.parent, " ".join(words[1:]))
+                    if tex is None:
+                        raise ScanError(mtl.parent / words[-1], f"texture named in {mtl.name} not found")
+                    found.append(tex)
+    elif fmt == "ply":
+        header = path.read_bytes()[:65536].split(b"end_header")[0].decode("latin-1")
+        for name in re.findall(r"^comment\s+TextureFile\s+(.+?)\s*$", header, re.M):
+            tex = _existing(path.parent, name)
+            if tex is None:
+                raise ScanError(path.parent / name, f"texture named in {path.name} not found")
+            found.append(tex)
+    return list(dict.fromkeys(found)), notes
+
+
+def _existing(folder: Path, name: str) -> Path | None:
+    """A file named in a mesh or MTL: the whole name (it may hold spaces), else its last word
+    (map_Kd may carry options such as '-bm 0.5 file.png'); OBJ writers on Windows use '\\'."""
+    name = name.strip().strip('"').replace("\\", "/")
+    for candidate in (name, name.split()[-1] if name.split() else name):
+        if (folder / candidate).is_file():
+            return folder / candidate
+    return None
+
+
+def loose_textures(folder: Path, prefix: str = "") -> list[Path]:
+    """Albedo-looking images in `folder` and its tex/ or textures/ subfolder."""
+    dirs = [folder, *(d for d in sorted(folder.iterdir()) if d.is_dir() and d.name.lower() in TEXTURE_DIRS)]
+    return [p for d in dirs for p in sorted(d.iterdir())
+            if p.is_file() and p.suffix.lower() in IMAGE_EXTS and p.name.startswith(prefix)
+            and any(word in p.stem.lower() for word in ALBEDO_WORDS)]
+
+
+def read_texture(path: Path) -> tuple[np.ndarray, list[str]]:
+    """An image file -> (H, W, 3) float32 linear albedo, top row first, and notes."""
+    if not path.is_file():
+        raise ScanError(path, "texture file not found")
+    try:
+        with Image.open(path) as image:
+            image.load()
+            return _linear_image(image)
+    except Exception as err:      # PIL raises OSError, SyntaxError, ValueError, DecompressionBomb...
+        raise ScanError(path, f"cannot decode texture ({type(err).__name__}: {err})") from None
+
+
+def _linear_image(image: Image.Image, factor: np.ndarray | None = None) -> tuple[np.ndarray, list[str]]:
+    notes = []
+    if image.mode in ("I;16", "I;16B", "I;16L", "I"):       # 16-bit grey, still sRGB-encoded
+        grey = srgb_to_linear(np.clip(np.asarray(image, dtype=np.float64) / 65535.0, 0, 1))
+        linear = np.repeat(grey[..., None], 3, axis=2).astype(np.float32)
+    else:
+        linear = decode_8bit_srgb(np.asarray(image.convert("RGB")))
+    if image.mode in ("RGBA", "LA", "PA") or "transparency" in image.info:
+        alpha = np.asarray(image.convert("RGBA"))[..., 3]
+        if alpha.min() < 255:
+            notes.append(f"texture alpha dropped ({np.mean(alpha < 255):.1%} of texels not opaque)")
+    if factor is not None and not np.all(factor == 1.0):
+        linear = linear * factor.astype(np.float32)
+        notes.append(f"texture multiplied by baseColorFactor {np.round(factor, 4).tolist()}")
+    return linear, notes
+
+
+def _material_image(material) -> Image.Image | None:
+    image = getattr(material, "baseColorTexture", None)           # glTF (PBRMaterial)
+    return image if image is not None else getattr(material, "image", None)   # OBJ, PLY
+
+
+def _factor(material) -> np.ndarray | None:
+    """glTF baseColorFactor (linear RGB); trimesh stores it as 8-bit RGBA."""
+    value = getattr(material, "baseColorFactor", None)
+    return None if value is None else np.asarray(value, dtype=np.float64)[:3] / 255.0
+
+
+def _albedo(source: ScanSource, parts: list[trimesh.Trimesh], fmt: str, named: list[Path]):
+    """(vertices, faces, uv, texture, vertex_colours, texture_source, notes) for the parts."""
+    path = source.mesh
+    textured = [p for p in parts if isinstance(p.visual, trimesh.visual.TextureVisuals)]
+    coloured = [p for p in parts
+                if isinstance(p.visual, trimesh.visual.ColorVisuals) and p.visual.kind == "vertex"]
+    materials = list({id(p.visual.material): p.visual.material for p in textured}.values())
+    # glTF images are embedded. An OBJ/PLY texture counts only when the file names it: for an
+    # OBJ with UVs and no material trimesh invents a 2x2 grey placeholder image.
+    embedded = fmt in ("glb", "gltf")
+    has_texture = any(_material_image(m) is not None for m in materials) if embedded else bool(named)
+
+    if source.albedo is not None:
+        texture, notes = read_texture(source.albedo)
+        return (*_with_uv(path, parts, source.albedo.name), texture, None, source.albedo,
+                [f"albedo {source.albedo.name} from {SIDECAR}", *notes])
+    if coloured and len(coloured) == len(parts):
+        vertices, faces = _concatenate(parts)
+        rgb = np.concatenate([p.visual.vertex_colors[:, :3] for p in parts])
+        linear = rgb.astype(np.float32) / 255 if embedded else decode_8bit_srgb(rgb)
+        return vertices, faces, None, None, linear, None, ["albedo from vertex colours"]
+    if coloured:
+        raise ScanError(path, "mixes vertex-coloured and textured parts")
+    if len(materials) == 1 and has_texture and not (embedded or len(named) > 1):
+        texture, notes = read_texture(named[0])       # our own read: errors name the file
+        return (*_with_uv(path, parts, named[0].name), texture, None, named[0],
+                [f"albedo from {named[0].name}", *notes])
+    if len(materials) == 1 and has_texture:
+        material = materials[0]
+        try:
+            texture, notes = _linear_image(_material_image(material), _factor(material))
+        except Exception as err:
+            raise ScanError(path, f"cannot decode its texture ({type(err).__name__}: {err})") from None
+        return (*_with_uv(path, parts, "an embedded texture"), texture, None, None,
+                ["albedo from embedded texture", *notes])
+    if embedded and not has_texture and _gltf_declares_texture(path):
+        # trimesh drops an embedded image it cannot decode without a word; do not fall back
+        # to a flat baseColorFactor in its place.
+        raise ScanError(path, "cannot decode its embedded baseColorTexture")
+    if has_texture:
+        for texture_path in named:     # trimesh skips a texture it cannot decode: fail instead
+            read_texture(texture_path)
+        return _packed(path, parts, materials)
+    loose = loose_textures(source.folder, source.texture_prefix)
+    if len(loose) > 1:
+        names = ", ".join(str(p.relative_to(source.folder)) for p in loose)
+        raise ScanError(path, f"ambiguous: several loose textures ({names}); name one with "
+                              f"albedo = \"...\" in {SIDECAR}")
+    if loose and textured and all(p.visual.uv is not None for p in parts):
+        texture, notes = read_texture(loose[0])
+        return (*_with_uv(path, parts, loose[0].name), texture, None, loose[0],
+                [f"albedo from loose texture {loose[0].relative_to(source.folder)}", *notes])
+    if textured and len(textured) == len(parts) and all(_factor(m) is not None for m in materials):
+        vertices, faces = _concatenate(parts)
+        linear = np.concatenate([_factor_colours(p) for p in parts]).astype(np.float32)
+        return vertices, faces, None, None, linear, None, ["albedo from glTF baseColorFactor (no texture)"]
+    raise ScanError(path, "no albedo: neither UVs with a texture nor vertex colours "
+                          f"(and no loose texture in {source.folder})")
+
+
+def _concatenate(parts) -> tuple[np.ndarray, np.ndarray]:
+    offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
+    vertices = np.concatenate([np.asarray(p.vertices, dtype=np.float64) for p in parts])
+    faces = np.concatenate([np.asarray(p.faces, dtype=np.int64) + o for p, o in zip(parts, offsets)])
+    return vertices, faces
+
+
+def _with_uv(path: Path, parts, texture: str):
+    """(vertices, faces, uv) of parts that all carry per-vertex UVs."""
+    for p in parts:
+        uv = getattr(p.visual, "uv", None)
+        if uv is None or len(uv) != len(p.vertices):
+            raise ScanError(path, f"has a texture ({texture}) but no UV coordinates")
+    vertices, faces = _concatenate(parts)
+    return vertices, faces, np.concatenate([np.asarray(p.visual.uv, dtype=np.float64)[:, :2] for p in parts])
+
+
+def _gltf_declares_texture(path: Path) -> bool:
+    """Whether a glTF/GLB's JSON gives any material a baseColorTexture."""
+    try:
+        data = path.read_bytes()
+        if data[:4] == b"glTF":            # GLB: 12-byte header, then the JSON chunk
+            length, kind = struct.unpack_from("<I4s", data, 12)
+            data = data[20:20 + length] if kind == b"JSON" else b"{}"
+        header = json.loads(data)
+    except (OSError, ValueError, struct.error):
+        return False
+    return any("baseColorTexture" in m.get("pbrMetallicRoughness", {}) for m in header.get("materials", []))
+
+
+def _factor_colours(part) -> np.ndarray:
+    """baseColorFactor, times glTF COLOR_0 when the primitive has one (trimesh keeps it as a
+    vertex attribute of the texture visuals)."""
+    rgb = np.broadcast_to(_factor(part.visual.material), (len(part.vertices), 3))
+    colour = part.visual.vertex_attributes.get("color")
+    if colour is not None and len(colour) == len(part.vertices):
+        colour = np.asarray(colour)
+        scale = np.iinfo(colour.dtype).max if colour.dtype.kind in "ui" else 1.0
+        rgb = rgb * colour[:, :3] / scale
+    return rgb
+
+
+def _packed(path: Path, parts, materials):
+    """Several materials: trimesh packs their images into one atlas (and remaps UVs). It
+    would multiply baseColorFactor into the sRGB-encoded bytes, so bake it in linear first."""
+    for material in materials:
+        factor, image = _factor(material), getattr(material, "baseColorTexture", None)
+        if image is not None and factor is not None and not np.all(factor == 1.0):
+            linear, _ = _linear_image(image, factor)
+            material.baseColorTexture = Image.fromarray(
+                np.round(linear_to_srgb(linear) * 255).astype(np.uint8))
+            material.baseColorFactor = None
+    try:
+        merged = trimesh.util.concatenate(parts)
+        texture, notes = _linear_image(_material_image(merged.visual.material))
+    except Exception as err:
+        raise ScanError(path, f"cannot combine its {len(materials)} materials' textures "
+                              f"({type(err).__name__}: {err})") from None
+    uv = getattr(merged.visual, "uv", None)
+    if uv is None or len(uv) != len(merged.vertices):
+        raise ScanError(path, "has textures but no UV coordinates")
+    height, width = texture.shape[:2]
+    return (np.asarray(merged.vertices, dtype=np.float64), np.asarray(merged.faces, dtype=np.int64),
+            np.asarray(uv, dtype=np.float64)[:, :2], texture, None, None,
+            [f"albedo: {len(materials)} materials packed into one {width}x{height} atlas by trimesh", *notes])
