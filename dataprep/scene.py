@@ -97,6 +97,15 @@ def bounding_sphere(vertices: np.ndarray) -> tuple[np.ndarray, float]:
     return centre, float(np.linalg.norm(vertices - centre, axis=1).max())
 
 
+def _opaque_transform(mi, matrix: np.ndarray):
+    """A Transform4f whose entries are opaque JIT variables (no literal-baked recompiles)."""
+    import drjit as dr
+
+    transform = mi.Transform4f(np.asarray(matrix, np.float64).tolist())
+    dr.make_opaque(transform)
+    return transform
+
+
 @dataclass
 class RenderScene:
     """A loaded scene plus the handles needed to move its camera and environment."""
@@ -117,18 +126,23 @@ class RenderScene:
             raise ValueError(f"scene was built for a {self.width}x{self.height} {self.camera_model} camera, "
                              f"got {camera.width}x{camera.height} {camera.model}; build a new scene")
         mi = mitsuba()
+        import drjit as dr
+
+        # Every per-view value goes in as an opaque JIT variable: a Python float would be baked
+        # into the kernel as a literal and force a recompile (~0.3 s) for each new view.
+        opaque = lambda value: dr.opaque(mi.Float, float(value))  # noqa: E731
         pose = camera.cam_to_world @ OPENCV_TO_MITSUBA_SENSOR
         if camera.model == "perspective":
-            self.params["sensor.x_fov"] = float(np.degrees(2 * np.arctan((camera.width / 2) / camera.K[0, 0])))
+            self.params["sensor.x_fov"] = opaque(np.degrees(2 * np.arctan((camera.width / 2) / camera.K[0, 0])))
             for axis, size, c in (("x", camera.width, camera.K[0, 2]), ("y", camera.height, camera.K[1, 2])):
                 # Mitsuba's offset is a fraction of the film size from the film centre, measured along
                 # its own sensor axes, which point the other way (x left, y up) from ours.
-                self.params[f"sensor.principal_point_offset_{axis}"] = float(-(c - (size - 1) / 2) / size)
+                self.params[f"sensor.principal_point_offset_{axis}"] = opaque(-(c - (size - 1) / 2) / size)
         else:
             # Mitsuba's orthographic film spans [-1, 1] in camera x (aspect-corrected in y): scale it
             # so that one pixel is 1 / fx scene units, as our K says.
             pose = pose @ np.diag([camera.width / (2 * camera.K[0, 0]), camera.width / (2 * camera.K[0, 0]), 1, 1])
-        self.params["sensor.to_world"] = mi.Transform4f(pose.tolist())
+        self.params["sensor.to_world"] = _opaque_transform(mi, pose)
         self.params.update()
 
     def set_environment(self, rotation_deg: float, scale: float) -> None:
@@ -136,8 +150,12 @@ class RenderScene:
         if not self.has_environment:
             raise ValueError("scene has no environment map")
         mi = mitsuba()
-        self.params["env.to_world"] = mi.Transform4f().rotate([0, 1, 0], float(rotation_deg))
-        self.params["env.scale"] = float(scale)
+        import drjit as dr
+
+        c, s = np.cos(np.radians(rotation_deg)), np.sin(np.radians(rotation_deg))
+        rotation = np.array([[c, 0, s, 0], [0, 1, 0, 0], [-s, 0, c, 0], [0, 0, 0, 1.0]])  # about +Y
+        self.params["env.to_world"] = _opaque_transform(mi, rotation)
+        self.params["env.scale"] = dr.opaque(mi.Float, float(scale))
         self.params.update()
         self.environment_rotation_deg, self.environment_scale = float(rotation_deg), float(scale)
 
