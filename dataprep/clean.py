@@ -3,7 +3,7 @@
 Cleaning is numpy rather than pymeshlab: pymeshlab's meshing_remove_duplicate_vertices merges
 by position alone, keeping one of the per-vertex UVs (or colours) of the merged vertices, so it
 would weld every UV seam and smear the texture across it. Here a vertex is a duplicate only
-when its position AND its UV (or colour) are bit-identical to an earlier one.
+when its position AND its UV (or colour) are equal to an earlier one (as numbers: -0.0 == 0.0).
 
 Decimation is pymeshlab's quadric edge collapse. With a texture it runs on a mesh welded by
 position whose UVs live on the face corners (wedges), so that seams neither crack open nor

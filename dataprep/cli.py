@@ -13,19 +13,37 @@ import time
 from pathlib import Path
 
 from .scan import ScanError
+from .variant import VariantError
 from .views import ViewSettings, render_scan_file
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, not {value}")
+    return value
+
+
+def _open_interval(lo: float, hi: float):
+    def parse(text: str) -> float:
+        value = float(text)
+        if not lo < value < hi:
+            raise argparse.ArgumentTypeError(f"must lie strictly between {lo:g} and {hi:g}, not {value:g}")
+        return value
+    return parse
 
 
 def _add_view_settings(p: argparse.ArgumentParser) -> None:
     d = ViewSettings()
-    p.add_argument("--resolution", type=int, default=d.resolution, help="square image size in pixels")
+    p.add_argument("--resolution", type=_positive_int, default=d.resolution, help="square image size in pixels")
     p.add_argument("--camera", choices=("perspective", "orthographic"), default=d.camera)
-    p.add_argument("--fov", type=float, default=d.fov_deg, help="horizontal field of view, degrees")
-    p.add_argument("--pitch", type=float, default=d.pitch_deg, help="camera elevation, degrees")
-    p.add_argument("--spp", type=int, default=d.spp, help="samples per pixel of the shaded RGB")
+    p.add_argument("--fov", type=_open_interval(0, 180), default=d.fov_deg,
+                   help="horizontal field of view, degrees")
+    p.add_argument("--pitch", type=_open_interval(-90, 90), default=d.pitch_deg, help="camera elevation, degrees")
+    p.add_argument("--spp", type=_positive_int, default=d.spp, help="samples per pixel of the shaded RGB")
     p.add_argument("--seed", type=int, default=d.seed, help="base seed; view k uses seed + k")
-    p.add_argument("--max-faces", type=int, default=None, help="decimate the scan to this many faces")
-    p.add_argument("--views", type=int, default=4, help="number of views, evenly spaced in yaw from 0")
+    p.add_argument("--max-faces", type=_positive_int, default=None, help="decimate the scan to this many faces")
+    p.add_argument("--views", type=_positive_int, default=4, help="number of views, evenly spaced in yaw from 0")
 
 
 def _settings(args) -> ViewSettings:
@@ -77,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
                                        _yaws(args.views), _settings(args))
             _report(args.out / "examples", timings, args.views)
             print(f"demo done in {time.perf_counter() - start:.1f} s; look at {args.out / 'examples'}/*.png")
-    except ScanError as error:
+    except (ScanError, VariantError) as error:
         print(f"dataprep: {error}", file=sys.stderr)
         return 2
     return 0

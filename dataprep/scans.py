@@ -9,12 +9,14 @@ and `unit` (see `read_sidecar`); `up`, `facing` and `unit` are not applied here 
 
 Albedo, in order of precedence:
 1. the sidecar's `albedo` image (the mesh's UVs index it);
-2. the texture the file names: OBJ `map_Kd` in its MTL (Kd is ignored when a map is present,
+2. per-vertex colours when every part has them (PLY colours, glTF COLOR_0);
+3. the texture the file names: OBJ `map_Kd` in its MTL (Kd is ignored when a map is present,
    as Blender does), PLY `comment TextureFile`, glTF `baseColorTexture` times
    `baseColorFactor`; several materials are packed into one atlas by trimesh;
-3. one loose texture beside the mesh or in its `tex/` or `textures/` folder whose name
+4. one loose texture beside the mesh or in its `tex/` or `textures/` folder whose name
    contains albedo, diffuse, basecolor, base_color, _dif or _texture (RenderPeople style);
-4. per-vertex colours (PLY/OBJ colours, glTF COLOR_0), or a constant glTF baseColorFactor.
+5. a constant glTF baseColorFactor; OBJ `v x y z r g b` colours of a mesh with UVs but no
+   texture.
 
 Colour encoding: 8-bit images and PLY/OBJ vertex colours are sRGB-encoded and decoded with
 `colour`; glTF COLOR_0 and baseColorFactor are linear by the glTF 2.0 specification. Alpha is
@@ -253,11 +255,16 @@ def _existing(folder: Path, name: str) -> Path | None:
     return None
 
 
+def _has_prefix(name: str, prefix: str) -> bool:
+    """`body_albedo.png` belongs to `body`, `body2_albedo.png` does not."""
+    return name.startswith(prefix) and (not prefix or not name[len(prefix):len(prefix) + 1].isalnum())
+
+
 def loose_textures(folder: Path, prefix: str = "") -> list[Path]:
     """Albedo-looking images in `folder` and its tex/ or textures/ subfolder."""
     dirs = [folder, *(d for d in sorted(folder.iterdir()) if d.is_dir() and d.name.lower() in TEXTURE_DIRS)]
     return [p for d in dirs for p in sorted(d.iterdir())
-            if p.is_file() and p.suffix.lower() in IMAGE_EXTS and p.name.startswith(prefix)
+            if p.is_file() and p.suffix.lower() in IMAGE_EXTS and _has_prefix(p.name, prefix)
             and any(word in p.stem.lower() for word in ALBEDO_WORDS)]
 
 
@@ -357,6 +364,14 @@ def _albedo(source: ScanSource, parts: list[trimesh.Trimesh], fmt: str, named: l
         vertices, faces = _concatenate(parts)
         linear = np.concatenate([_factor_colours(p) for p in parts]).astype(np.float32)
         return vertices, faces, None, None, linear, None, ["albedo from glTF baseColorFactor (no texture)"]
+    if not embedded and parts and all(len(p.vertex_attributes.get("color", ())) == len(p.vertices)
+                                      for p in parts):
+        # An OBJ with `v x y z r g b` and `vt` but no texture: trimesh keeps the colours as a
+        # mesh vertex attribute beside its placeholder texture visuals.
+        vertices, faces = _concatenate(parts)
+        rgb = np.concatenate([np.asarray(p.vertex_attributes["color"], np.float64)[:, :3] for p in parts])
+        linear = srgb_to_linear(np.clip(rgb / (255.0 if rgb.max() > 1 else 1.0), 0, 1)).astype(np.float32)
+        return vertices, faces, None, None, linear, None, ["albedo from OBJ vertex colours (sRGB)"]
     raise ScanError(path, "no albedo: neither UVs with a texture nor vertex colours "
                           f"(and no loose texture in {source.folder})")
 
@@ -415,7 +430,10 @@ def _packed(path: Path, parts, materials):
             material.baseColorFactor = None
     try:
         merged = trimesh.util.concatenate(parts)
-        texture, notes = _linear_image(_material_image(merged.visual.material))
+        # The packed atlas is RGBA with transparent padding: its alpha says nothing about the scan.
+        texture, _ = _linear_image(_material_image(merged.visual.material).convert("RGB"))
+        notes = [note for m in materials if _material_image(m) is not None
+                 for note in _linear_image(_material_image(m))[1] if "alpha" in note]
     except Exception as err:
         raise ScanError(path, f"cannot combine its {len(materials)} materials' textures "
                               f"({type(err).__name__}: {err})") from None

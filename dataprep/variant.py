@@ -24,6 +24,10 @@ LLVM_SEARCH_GLOBS = (
     "/opt/homebrew/opt/llvm/lib/libLLVM*.dylib",
 )
 _PREFERENCE = ("cuda_ad_rgb", "llvm_ad_rgb", "scalar_rgb")
+
+
+class VariantError(RuntimeError):
+    """The requested Mitsuba variant cannot run on this machine."""
 _chosen: str | None = None
 
 
@@ -81,7 +85,7 @@ def mitsuba(variant: str | None = None):
                     "variant, which is 10-100x slower." % MIN_LLVM_MAJOR,
                     RuntimeWarning, stacklevel=2)
             return mi
-    raise RuntimeError(f"dataprep: Mitsuba variant {requested or _PREFERENCE} is not usable on this machine "
+    raise VariantError(f"Mitsuba variant {requested or _PREFERENCE} is not usable on this machine "
                        f"(DRJIT_LIBLLVM_PATH={os.environ.get('DRJIT_LIBLLVM_PATH')!r})")
 
 

@@ -1,7 +1,6 @@
 """Render views of one scan under one HDRI into a folder of examples (EXR + JSON + PNG).
 
-This is the single-scan path used by `dataprep view` and `dataprep demo`; whole datasets with
-shards, manifests and executors are `dataprep render`. The scene is built once per scan and each
+This is the single-scan path used by `dataprep view` and `dataprep demo`. The scene is built once per scan and each
 view only moves the camera and the environment, so kernels compile once.
 """
 from __future__ import annotations

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from dataprep.exr import ExrError, read_example
-from dataprep.schema import LAYERS_BY_NAME, OBSERVATION_CHANNELS, observation_set
+from dataprep.schema import LAYERS_BY_NAME, OBSERVATION_CHANNELS, OBSERVATION_LAYERS, observation_set
 
 
 def inspect(path: Path) -> str:
@@ -24,8 +24,9 @@ def inspect(path: Path) -> str:
         values = array[mask] if mask is not None and name not in ("rgb", "mask") else array.reshape(-1, array.shape[-1])
         lo, hi = (values.min(0), values.max(0)) if len(values) else (np.zeros(1), np.zeros(1))
         lines.append(f"  {name:<13} {LAYERS_BY_NAME[name].pixel_type:<5} "
-                     f"min {np.round(lo, 4).tolist()} max {np.round(hi, 4).tolist()}")
-    if all(layer in layers for layer in ("albedo_front", "depth_back")):
+                     f"min {np.round(lo.astype(np.float64), 4).tolist()} "
+                     f"max {np.round(hi.astype(np.float64), 4).tolist()}")
+    if all(layer.name in layers for layer in OBSERVATION_LAYERS):
         lines.append(f"  observation set x0: {observation_set(layers).shape} ({OBSERVATION_CHANNELS} channels)")
     return "\n".join(lines)
 

@@ -347,3 +347,28 @@ def test_mesh_file_in_its_own_folder_is_that_folders_scan(tmp_path):
     scan = load_scan_path(tmp_path / "p.1" / "quad.obj")
     assert scan.scan_id == "p_1"
     assert source_for_path(tmp_path / "p.1" / "quad.obj").frame == {"up": "+z", "facing": "-y", "unit": "auto"}
+
+
+def test_obj_vertex_colours_with_uvs_but_no_texture(tmp_path):
+    # `v x y z r g b` (float sRGB colours) with `vt` lines and no material: the colours are the albedo.
+    folder = tmp_path / "coloured"
+    folder.mkdir()
+    (folder / "c.obj").write_text("v 0 0 0 1 0 0\nv 1 0 0 1 0 0\nv 0 1 0 0.5 0.5 0.5\n"
+                                  "vt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\n")
+    scan = load_scan_path(folder)
+    assert scan.texture is None and scan.vertex_colors is not None
+    by_position = {tuple(v): c for v, c in zip(scan.vertices.tolist(), scan.vertex_colors.tolist())}
+    np.testing.assert_allclose(by_position[(0.0, 0.0, 0.0)], [1, 0, 0], atol=1e-6)
+    grey = ((0.5 + 0.055) / 1.055) ** 2.4  # sRGB decoding written out
+    np.testing.assert_allclose(by_position[(0.0, 1.0, 0.0)], [grey] * 3, atol=1e-6)
+
+
+def test_loose_texture_of_a_root_mesh_must_match_its_whole_stem(tmp_path):
+    # Two meshes loose in one folder: each is its own scan and takes only textures named after it.
+    (tmp_path / "other.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    (tmp_path / "body.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\n")
+    two_row_png(tmp_path / "body2_albedo.png")
+    with pytest.raises(ScanError, match="no albedo"):
+        load_scan_path(tmp_path / "body.obj")
+    two_row_png(tmp_path / "body_albedo.png")
+    assert load_scan_path(tmp_path / "body.obj").texture_source.name == "body_albedo.png"

@@ -1,0 +1,217 @@
+"""The command lines, run in-process: `dataprep synth`, `dataprep view`, `dataprep demo` and
+`model inspect`, on the synthetic person at a tiny resolution, and their exit code 2 on bad input."""
+import contextlib
+import io
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dataprep import cli as dataprep_cli
+from dataprep.exr import read_example
+from dataprep.synth import HEIGHT_M
+from model import cli as model_cli
+
+RESOLUTION, SPP, BASE_SEED, FOV_DEG = 32, 4, 5, 30.0
+LAYER_NAMES = ("rgb", "mask", "albedo_front", "albedo_back", "normal_front", "normal_back",
+               "depth_front", "depth_back")
+
+
+def run_captured(main, argv):
+    """(exit code, stdout, stderr) of a CLI main run in-process (for module-scoped fixtures,
+    where capsys is not available)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(argv)
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def synth_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    return root, *run_captured(dataprep_cli.main, ["synth", "--out", str(root)])
+
+
+@pytest.fixture(scope="module")
+def synth_root(synth_run) -> Path:
+    root, code, _, err = synth_run
+    assert code == 0, err
+    return root
+
+
+@pytest.fixture(scope="module")
+def views(synth_root, tmp_path_factory):
+    """Two views of the synthetic person under the synthetic sky: (out folder, rc, stdout, stderr)."""
+    out = tmp_path_factory.mktemp("views") / "v"
+    argv = ["view", "--scan", str(synth_root / "scans" / "synth_person"),
+            "--hdri", str(synth_root / "hdri" / "synth_sky.exr"), "--out", str(out),
+            "--resolution", str(RESOLUTION), "--spp", str(SPP), "--views", "2", "--seed", str(BASE_SEED)]
+    return out, *run_captured(dataprep_cli.main, argv)
+
+
+@pytest.fixture(scope="module")
+def metadata(views) -> list[dict]:
+    out, code, _, err = views
+    assert code == 0, err
+    return [json.loads((out / f"synth_person_v{k:03d}.json").read_text()) for k in range(2)]
+
+
+# ------------------------------------------------------------------------------- good input
+
+def test_synth_writes_the_person_and_the_hdri(synth_run):
+    root, code, out, err = synth_run
+    assert code == 0 and err == ""
+    assert out.strip() == f"wrote {root / 'scans'} and {root / 'hdri'}"
+    person = root / "scans" / "synth_person"
+    assert sorted(p.name for p in person.iterdir()) == ["albedo.png", "synth_person.mtl", "synth_person.obj"]
+    assert [p.name for p in (root / "hdri").iterdir()] == ["synth_sky.exr"]
+
+
+def test_view_writes_exr_json_png_per_view_and_reports_timings(views):
+    out, code, stdout, err = views
+    assert code == 0, err
+    expected = sorted(f"synth_person_v{k:03d}.{ext}" for k in range(2) for ext in ("exr", "json", "png"))
+    assert sorted(p.name for p in out.iterdir()) == expected
+    report = json.loads(stdout)
+    assert report["out"] == str(out) and report["views"] == 2
+    assert {"scene_load", "front_maps", "back_maps", "shaded_rgb", "exr_write"} <= set(report["seconds_per_call"])
+    assert all(seconds >= 0 for seconds in report["seconds_per_call"].values())
+
+
+def test_view_metadata_has_the_documented_keys(metadata):
+    for k, meta in enumerate(metadata):
+        assert meta["schema_version"] == "1.0"
+        assert meta["example_id"] == f"synth_person_v{k:03d}"
+        assert {"schema_version", "example_id", "camera", "scan", "hdri", "seed", "render",
+                "background", "software"} <= set(meta)
+        camera = meta["camera"]
+        assert camera["model"] == "perspective"
+        assert camera["width"] == camera["height"] == RESOLUTION
+        fx = (RESOLUTION / 2) / np.tan(np.radians(FOV_DEG) / 2)       # --fov is horizontal, edge to edge
+        c = (RESOLUTION - 1) / 2                                        # pixel centres at integers
+        np.testing.assert_allclose(camera["K"], [[fx, 0, c], [0, fx, c], [0, 0, 1]])
+        cam_to_world = np.array(camera["cam_to_world"])
+        assert cam_to_world.shape == (4, 4)
+        np.testing.assert_allclose(cam_to_world[3], [0, 0, 0, 1])
+        np.testing.assert_allclose(cam_to_world[:3, :3] @ cam_to_world[:3, :3].T, np.eye(3), atol=1e-12)
+        assert meta["render"]["spp"] == SPP
+        assert {"python", "mitsuba_variant", "mitsuba", "drjit", "numpy", "OpenEXR"} <= set(meta["software"])
+        assert meta["software"]["mitsuba_variant"].endswith("_rgb")
+
+
+def test_views_are_evenly_spaced_in_yaw_and_look_at_the_origin(metadata):
+    assert [meta["view"]["yaw_deg"] for meta in metadata] == [0.0, 180.0]
+    front, back = (np.array(meta["camera"]["cam_to_world"]) for meta in metadata)
+    # Yaw 0: camera on +Z looking along -Z at the person's front; yaw 180: on -Z.
+    assert front[2, 3] > 1.0 and back[2, 3] < -1.0
+    np.testing.assert_allclose(front[:3, 3], -back[:3, 3], atol=1e-9)
+    np.testing.assert_allclose(front[:3, 2], -front[:3, 3] / np.linalg.norm(front[:3, 3]), atol=1e-12)
+
+
+def test_the_two_views_have_seeds_base_and_base_plus_one(metadata):
+    assert [meta["seed"] for meta in metadata] == [BASE_SEED, BASE_SEED + 1]
+
+
+def test_scan_metadata_records_the_canonical_transform(metadata):
+    scan = metadata[0]["scan"]
+    assert scan["id"] == "synth_person" and Path(scan["source"]).name == "synth_person.obj"
+    # The synthetic person is already metric, +Y up, facing +Z, feet at y = 0: canonicalisation
+    # only centres its bounding box, so the feet move from y = 0 to y = -HEIGHT_M / 2.
+    matrix = np.array(scan["canonical_from_source"])
+    np.testing.assert_allclose(matrix[:3, :3], np.eye(3))
+    assert matrix[1, 3] == pytest.approx(-HEIGHT_M / 2)
+    np.testing.assert_allclose(matrix[3], [0, 0, 0, 1])
+    assert scan["faces"] > 1000 and scan["vertices"] > 1000
+    assert any(note.startswith("canonical:") and "unit m (auto)" in note for note in scan["notes"])
+
+
+def test_hdri_metadata_records_the_exposure(metadata):
+    hdri = metadata[0]["hdri"]
+    assert hdri["id"] == "synth_sky" and Path(hdri["source"]).name == "synth_sky.exr"
+    assert hdri["ev"] == 0.0 and hdri["rotation_deg"] == 0.0
+    assert hdri["normalisation"] == pytest.approx(1 / hdri["mean_luminance"])
+    assert hdri["scale"] == pytest.approx(hdri["normalisation"])      # scale = normalisation * 2**ev
+
+
+def test_model_inspect_prints_every_layer_and_the_14_channel_observation_set(views, capsys):
+    out, code, _, err = views
+    assert code == 0, err
+    exr = out / "synth_person_v000.exr"
+    layers = read_example(exr)
+    foreground = int((layers["mask"][..., 0] > 0).sum())
+    assert 0 < foreground < RESOLUTION * RESOLUTION
+    assert (layers["depth_back"][..., 0] >= layers["depth_front"][..., 0]).all()
+
+    assert model_cli.main(["inspect", str(exr)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == f"{exr}: {RESOLUTION}x{RESOLUTION}, {foreground} foreground pixels"
+    assert [line.split()[0] for line in lines[1:9]] == list(LAYER_NAMES)
+    assert lines[9].strip() == f"observation set x0: ({RESOLUTION}, {RESOLUTION}, 14) (14 channels)"
+
+
+def test_demo_writes_inputs_and_examples(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert dataprep_cli.main(["demo", "--out", str(out), "--resolution", "16", "--spp", "1", "--views", "1"]) == 0
+    stdout = capsys.readouterr().out
+    assert (out / "inputs" / "scans" / "synth_person" / "synth_person.obj").is_file()
+    assert (out / "inputs" / "hdri" / "synth_sky.exr").is_file()
+    assert sorted(p.name for p in (out / "examples").iterdir()) == [
+        "synth_person_v000.exr", "synth_person_v000.json", "synth_person_v000.png"]
+    assert f"look at {out / 'examples'}/*.png" in stdout
+
+
+# -------------------------------------------------------------------------------- bad input
+
+def test_view_of_a_missing_scan_exits_2_naming_the_path(tmp_path, capsys):
+    missing = tmp_path / "nowhere" / "person.obj"
+    out = tmp_path / "out"
+    assert dataprep_cli.main(["view", "--scan", str(missing), "--out", str(out)]) == 2
+    captured = capsys.readouterr()
+    assert captured.err.strip() == f"dataprep: {missing}: no such file or folder"
+    assert captured.out == "" and not out.exists()
+
+
+def test_view_of_a_folder_with_two_meshes_exits_2_listing_both(synth_root, tmp_path, capsys):
+    folder = tmp_path / "two"
+    shutil.copytree(synth_root / "scans" / "synth_person", folder)
+    shutil.copy(folder / "synth_person.obj", folder / "other.obj")
+    assert dataprep_cli.main(["view", "--scan", str(folder), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"dataprep: {folder}: ambiguous: several meshes (other.obj, synth_person.obj)")
+    assert 'mesh = "..." in scan.toml' in err
+
+
+def test_view_with_a_corrupt_hdri_exits_2_naming_it(synth_root, tmp_path, capsys):
+    corrupt = tmp_path / "corrupt_sky.exr"
+    corrupt.write_bytes((synth_root / "hdri" / "synth_sky.exr").read_bytes()[:300])
+    out = tmp_path / "out"
+    argv = ["view", "--scan", str(synth_root / "scans" / "synth_person"), "--hdri", str(corrupt),
+            "--out", str(out), "--resolution", "8", "--spp", "1", "--views", "1"]
+    assert dataprep_cli.main(argv) == 2
+    assert capsys.readouterr().err.startswith(f"dataprep: {corrupt}: unreadable HDRI")
+    assert not out.exists()
+
+
+def test_model_inspect_of_a_truncated_exr_exits_2_naming_it(views, tmp_path, capsys):
+    out, code, _, err = views
+    assert code == 0, err
+    truncated = tmp_path / "truncated.exr"
+    truncated.write_bytes((out / "synth_person_v000.exr").read_bytes()[:2000])
+    assert model_cli.main(["inspect", str(truncated)]) == 2
+    assert capsys.readouterr().err.startswith(f"model: {truncated}: not a readable EXR")
+
+
+def test_model_inspect_of_an_exr_without_schema_channels_exits_2(synth_root, capsys):
+    sky = synth_root / "hdri" / "synth_sky.exr"                 # a plain RGB EXR, not an example
+    assert model_cli.main(["inspect", str(sky)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"model: {sky}: no channel of the dataprep schema found (['B', 'G', 'R'])")
+
+
+def test_usage_errors_exit_2_through_argparse(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        dataprep_cli.main(["view", "--out", "x"])                   # --scan is required
+    assert exit_info.value.code == 2
+    assert "the following arguments are required: --scan" in capsys.readouterr().err
