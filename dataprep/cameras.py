@@ -153,3 +153,15 @@ def framing_distance(radius: float, fov_x_deg: float, aspect_hw: float = 1.0, ma
     half = np.radians(fov_x_deg) / 2
     half_narrow = min(half, np.arctan(np.tan(half) * aspect_hw))
     return margin * radius / np.sin(half_narrow)
+
+
+def framed_camera(model: str, size: int, centre, radius: float, *, yaw_deg: float, pitch_deg: float = 0.0,
+                  roll_deg: float = 0.0, fov_deg: float = 30.0, margin: float = 1.05) -> Camera:
+    """A square camera orbiting ``centre`` whose image just holds the sphere of ``radius`` x margin."""
+    if model == "orthographic":
+        # Any distance outside the sphere gives the same image; 3 radii keeps depths readable.
+        pose = orbit_pose(yaw_deg, pitch_deg, 3.0 * radius, target=centre, roll_deg=roll_deg)
+        return orthographic(size, size, 2 * radius * margin, pose)
+    pose = orbit_pose(yaw_deg, pitch_deg, framing_distance(radius, fov_deg, margin=margin), target=centre,
+                      roll_deg=roll_deg)
+    return perspective(size, size, fov_deg, pose)

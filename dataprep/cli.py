@@ -3,6 +3,8 @@
     dataprep synth --out data/synth               # a synthetic person + HDRI
     dataprep view --scan data/synth/scans/synth_person --hdri data/synth/hdri/synth_sky.exr --out out/v
     dataprep demo --out out/demo                  # synth + 4 views + previews, end to end
+    dataprep render --scans DIR --hdri DIR [--job render_jobs/default.toml] [--out out/render]
+    dataprep merge-manifests out/render            # after all slices of a batch array finished
 """
 from __future__ import annotations
 
@@ -13,6 +15,8 @@ import time
 from pathlib import Path
 
 from .scan import ScanError
+from .execute import RenderError
+from .jobs import JobError
 from .variant import VariantError
 from .views import ViewSettings, render_scan_file
 
@@ -60,6 +64,34 @@ def _report(out: Path, timings, n: int) -> None:
     print(json.dumps({"out": str(out), "views": n, "seconds_per_call": per_call}, indent=1))
 
 
+def _render(args) -> int:
+    from .execute import run_job
+    from .jobs import JobSpec, load_job
+
+    if (args.task_index is None) != (args.num_tasks is None):
+        raise RenderError("--task-index and --num-tasks go together")
+    if args.task_index is not None and not 0 <= args.task_index < args.num_tasks:
+        raise RenderError(f"--task-index {args.task_index} is not in [0, {args.num_tasks})")
+    job = load_job(args.job) if args.job else JobSpec()
+    summary = run_job(job, args.scans, args.hdri, args.out, workers=args.workers,
+                      recycle_after_scans=args.recycle_after_scans, ray_address=args.ray,
+                      task_index=args.task_index, num_tasks=args.num_tasks, progress=not args.no_progress)
+    print(json.dumps({
+        "out": str(args.out), "manifest": str(summary.manifest) if summary.manifest else None,
+        "examples": summary.examples, "rendered_shards": summary.rendered_shards,
+        "skipped_shards": summary.skipped_shards, "failures": len(summary.failures),
+        "broken_shards": summary.broken_shards, "wall_seconds": round(summary.wall_seconds, 2),
+        "seconds_per_stage": {k: round(v, 2) for k, v in summary.seconds.items()}}, indent=1))
+    for failure in summary.failures:
+        print(f"dataprep: failed: {failure['path']}: {failure['reason']} ({len(failure['examples'])} examples)",
+              file=sys.stderr)
+    if not summary.ok:
+        print(f"dataprep: {len(summary.failures)} failures, {len(summary.broken_shards)} broken shards "
+              f"(re-run the same command to retry broken shards)", file=sys.stderr)
+        return 1
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="dataprep", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -78,6 +110,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     _add_view_settings(p)
 
+    p = commands.add_parser("render", help="render a dataset of WebDataset EXR shards from a job spec")
+    p.add_argument("--scans", type=Path, required=True, help="folder of scans (one subfolder or mesh each)")
+    p.add_argument("--hdri", type=Path, default=None, help="folder of .exr/.hdr maps; default: uniform white")
+    p.add_argument("--job", type=Path, default=None, help="TOML job spec; default: built-in (= render_jobs/default.toml)")
+    p.add_argument("--out", type=Path, default=Path("out/render"))
+    p.add_argument("--workers", type=int, default=1,
+                   help="local worker processes (each gets cores/workers Dr.Jit threads); 0 = in this process")
+    p.add_argument("--recycle-after-scans", type=_positive_int, default=16,
+                   help="replace a worker process after this many scans (bounds memory creep)")
+    p.add_argument("--ray", metavar="ADDRESS", default=None,
+                   help="run on Ray: 'auto' (existing cluster), host:port, or 'local' (start one here)")
+    p.add_argument("--task-index", type=int, default=None, help="this slice of a batch array (0-based)")
+    p.add_argument("--num-tasks", type=_positive_int, default=None, help="number of slices of the batch array")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    p = commands.add_parser("merge-manifests", help="join the slice manifests of a batch-array job")
+    p.add_argument("out", type=Path)
+
     args = parser.parse_args(argv)
     try:
         if args.command == "synth":
@@ -95,7 +145,12 @@ def main(argv: list[str] | None = None) -> int:
                                        _yaws(args.views), _settings(args))
             _report(args.out / "examples", timings, args.views)
             print(f"demo done in {time.perf_counter() - start:.1f} s; look at {args.out / 'examples'}/*.png")
-    except (ScanError, VariantError) as error:
+        elif args.command == "render":
+            return _render(args)
+        elif args.command == "merge-manifests":
+            from .manifest import merge_slice_manifests
+            print(f"wrote {merge_slice_manifests(args.out)}")
+    except (ScanError, VariantError, JobError, RenderError) as error:
         print(f"dataprep: {error}", file=sys.stderr)
         return 2
     return 0

@@ -118,6 +118,7 @@ class RenderScene:
     centre: np.ndarray         # bounding sphere of the scan, world units
     radius: float
     has_environment: bool
+    environment_id: str | None = None
     environment_rotation_deg: float = 0.0
     environment_scale: float = 1.0
 
@@ -144,6 +145,21 @@ class RenderScene:
             pose = pose @ np.diag([camera.width / (2 * camera.K[0, 0]), camera.width / (2 * camera.K[0, 0]), 1, 1])
         self.params["sensor.to_world"] = _opaque_transform(mi, pose)
         self.params.update()
+
+    def set_environment_map(self, environment: Environment) -> None:
+        """Swap the HDRI of this scene (same scan, same kernels) for another one."""
+        if not self.has_environment:
+            raise ValueError("scene was built without an environment map")
+        if self.environment_id == environment.hdri_id:
+            return
+        mi = mitsuba()
+        radiance = np.asarray(environment.radiance, np.float32)
+        # Mitsuba's envmap keeps one wrapped column on each side of the image (measured on 3.9.1:
+        # data is H x (W + 2) with columns [W-1, 0 .. W-1, 0]); a new map must come the same way.
+        padded = np.concatenate([radiance[:, -1:], radiance, radiance[:, :1]], axis=1)
+        self.params["env.data"] = mi.TensorXf(np.ascontiguousarray(padded))
+        self.params.update()
+        self.environment_id = environment.hdri_id
 
     def set_environment(self, rotation_deg: float, scale: float) -> None:
         """Rotate the environment about world +Y and set its radiance multiplier."""
@@ -180,7 +196,8 @@ def build_scene(scan: Scan, camera: Camera, environment: Environment | None = No
         scene["env"] = {"type": "constant", "radiance": {"type": "rgb", "value": float(constant_radiance)}}
     centre, radius = bounding_sphere(np.asarray(scan.vertices, np.float64))
     rs = RenderScene(mi.load_dict(scene), None, camera.model, camera.width, camera.height, centre, radius,
-                     has_environment=environment is not None)
+                     has_environment=environment is not None,
+                     environment_id=environment.hdri_id if environment is not None else None)
     rs.params = mi.traverse(rs.mi_scene)
     rs.set_camera(camera)
     return rs

@@ -9,7 +9,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from .cameras import framing_distance, orbit_pose, orthographic, perspective
+from .cameras import framed_camera
 from .canonical import canonicalise
 from .clean import clean_scan
 from .example import Lighting, render_example
@@ -46,13 +46,9 @@ def prepare_scan(path: Path, max_faces: int | None = None, target_height: float 
 
 
 def camera_for(scan_radius: float, yaw_deg: float, settings: ViewSettings):
-    size = settings.resolution
-    if settings.camera == "orthographic":
-        distance = 3.0 * scan_radius  # outside the bounding sphere; the extent sets the framing
-        pose = orbit_pose(yaw_deg, settings.pitch_deg, distance)
-        return orthographic(size, size, 2 * scan_radius * settings.margin, pose)
-    distance = framing_distance(scan_radius, settings.fov_deg, margin=settings.margin)
-    return perspective(size, size, settings.fov_deg, orbit_pose(yaw_deg, settings.pitch_deg, distance))
+    # Canonical scans are centred at the origin (canonical.py), so the camera orbits it.
+    return framed_camera(settings.camera, settings.resolution, (0.0, 0.0, 0.0), scan_radius, yaw_deg=yaw_deg,
+                         pitch_deg=settings.pitch_deg, fov_deg=settings.fov_deg, margin=settings.margin)
 
 
 def render_views(scan: Scan, environment: Environment | None, out: Path, yaws_deg: list[float],

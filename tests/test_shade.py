@@ -85,3 +85,21 @@ def test_same_seed_same_image_and_different_seed_different_noise():
     a, b = shade(rs, camera, 4, seed=1), shade(rs_env, camera, 4, seed=1)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, shade(rs, camera, 4, seed=2))
+
+
+def test_swapping_the_hdri_equals_building_the_scene_with_it():
+    from dataprep.hdri import Environment, solid_angle_mean_luminance
+
+    rng = np.random.default_rng(0)
+    maps = []
+    for name, shape in (("a", (16, 32)), ("b", (32, 64))):
+        radiance = rng.uniform(0.1, 4.0, (*shape, 3)).astype(np.float32)
+        maps.append(Environment(name, None, radiance, solid_angle_mean_luminance(radiance)))
+    camera = perspective(24, 24, 30.0, orbit_pose(10, 5, 3.0))
+    scan = coloured_scan(sphere(0.5, subdivisions=3), 0.7)
+    direct = build_scene(scan, camera, maps[1])
+    swapped = build_scene(scan, camera, maps[0])
+    swapped.set_environment_map(maps[1])
+    for rs in (direct, swapped):
+        rs.set_environment(rotation_deg=40.0, scale=maps[1].normalisation)
+    np.testing.assert_array_equal(shade(direct, camera, 8, seed=4), shade(swapped, camera, 8, seed=4))

@@ -1,0 +1,206 @@
+"""Run a render job: plan once, render the shards that are not finished on one of three
+executors, and write the manifest. All executors call the same ``worker.render_shard`` on the
+same plan, so they produce the same dataset.
+
+- local (default): a process pool on this machine; worker processes are recycled after a few
+  shards so that memory cannot creep over long jobs (mitsuba3 #1890, #1533).
+- Ray: ``ray.init(address)`` on an existing cluster (or a local instance for tests); tasks
+  write to ``out`` directly, which must be a filesystem shared by the cluster.
+- slices: ``task_index`` / ``num_tasks`` for Slurm job arrays and Kubernetes indexed jobs; each
+  slice writes its own manifest, and ``merge_slice_manifests`` joins them.
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import ctypes
+import json
+import multiprocessing
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tqdm import tqdm
+
+from . import manifest as manifests
+from .example import software_versions
+from .hdri import discover_hdris, hdri_id
+from .jobs import JobSpec
+from .plan import Plan, make_plan
+from .scans import discover_scans
+from .shards import file_sha256, write_json_atomic
+from .worker import STAGES, finished_record, render_shard
+
+JOB_FILE = "job.json"
+
+
+class RenderError(RuntimeError):
+    """A job that cannot run as asked (not a per-scan failure, which is recorded instead)."""
+
+
+@dataclass
+class Summary:
+    examples: int = 0               # examples in the finished shards of this run's scope
+    rendered_shards: int = 0        # shards rendered by this run
+    skipped_shards: int = 0         # shards already finished on disk
+    failures: list = field(default_factory=list)
+    broken_shards: list = field(default_factory=list)  # shards whose worker died (no record)
+    seconds: dict = field(default_factory=lambda: {stage: 0.0 for stage in STAGES})
+    wall_seconds: float = 0.0
+    manifest: Path | None = None
+
+    @property
+    def ok(self) -> bool:
+        return not self.failures and not self.broken_shards
+
+
+def _init_worker(threads: int) -> None:
+    """Worker process set-up: die with the parent (a kill -9 of the job must not leave orphans
+    writing into ``out``) and share the cores with the other workers."""
+    try:
+        ctypes.CDLL("libc.so.6").prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+    from .variant import mitsuba
+    mitsuba()
+    import drjit as dr
+    dr.set_thread_count(max(1, threads))
+
+
+def manifest_header(plan: Plan, scans_root: Path, hdri_root: Path | None) -> dict:
+    return {
+        "job": plan.job.to_dict(), "job_fingerprint": plan.job.fingerprint(),
+        "plan_fingerprint": plan.fingerprint(),
+        "inputs": {"scans_root": str(scans_root), "hdri_root": str(hdri_root) if hdri_root else None,
+                   "scans": {s.scan_id: {"mesh": str(s.mesh.relative_to(scans_root)) if s.mesh else None}
+                             for s in plan.scans},
+                   "hdris": {hdri_id(p): {"file": str(p.relative_to(hdri_root)), "sha256": file_sha256(p)}
+                             for p in plan.hdris}},
+        "shard_names": [s.name for s in plan.shards],
+        "software": software_versions(),
+    }
+
+
+def _claim(out: Path, plan: Plan) -> None:
+    """Refuse to mix two different jobs in one output folder."""
+    path = out / JOB_FILE
+    mine = {"job": plan.job.to_dict(), "plan_fingerprint": plan.fingerprint(), "shards": len(plan.shards),
+            "examples": plan.num_examples}
+    if path.is_file():
+        theirs = json.loads(path.read_text())
+        if theirs.get("plan_fingerprint") != mine["plan_fingerprint"]:
+            raise RenderError(f"{out} holds another job's dataset (plan {theirs.get('plan_fingerprint', '?')[:12]}, "
+                              f"this one is {mine['plan_fingerprint'][:12]}): use a new --out")
+        return
+    write_json_atomic(path, mine)
+
+
+def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *, workers: int = 1,
+            recycle_after_scans: int = 16, ray_address: str | None = None, task_index: int | None = None,
+            num_tasks: int | None = None, progress: bool = True) -> Summary:
+    start = time.perf_counter()
+    scans_root = Path(scans_root).resolve()
+    hdri_root = Path(hdri_root).resolve() if hdri_root else None
+    out = Path(out)
+    plan = make_plan(job, discover_scans(scans_root), discover_hdris(hdri_root) if hdri_root else [])
+    if not plan.shards:
+        raise RenderError(f"{scans_root}: no scans found")
+    out.mkdir(parents=True, exist_ok=True)
+    _claim(out, plan)
+    fingerprint = plan.fingerprint()
+    scope = plan.shards if task_index is None else plan.slice(task_index, num_tasks)
+    summary = Summary()
+    records, todo = [], []
+    for shard in scope:
+        record = finished_record(out, shard, fingerprint)
+        if record is None:
+            todo.append(shard)
+        else:
+            records.append(record)
+    summary.skipped_shards = len(records)
+    sources = {s.scan_id: s for s in plan.scans}
+    hdris = {hdri_id(p): p for p in plan.hdris}
+    args = (sources, hdris, scans_root, hdri_root, out, fingerprint)
+    bar = tqdm(total=sum(len(s.examples) for s in scope), initial=sum(r["count"] for r in records),
+               unit="ex", desc=f"render {out.name}", disable=not progress, smoothing=0.1)
+    try:
+        for shard, result in _execute(job, todo, args, workers, recycle_after_scans, ray_address):
+            if isinstance(result, BaseException):
+                summary.broken_shards.append({"shard": shard.name, "reason": f"{type(result).__name__}: {result}"})
+                continue
+            records.append(result)
+            summary.rendered_shards += 1
+            for stage, seconds in result["seconds"].items():
+                summary.seconds[stage] += seconds
+            bar.update(len(shard.examples))
+    finally:
+        bar.close()
+    summary.examples = sum(r["count"] for r in records)
+    summary.failures = [f for r in records for f in r["failures"]]
+    if not summary.broken_shards:
+        header = manifest_header(plan, scans_root, hdri_root)
+        if task_index is None:
+            summary.manifest = manifests.write_manifest(out, manifests.build_manifest(header, records))
+        else:
+            data = {"header": header, "slice": {"task_index": task_index, "num_tasks": num_tasks},
+                    "records": sorted(records, key=lambda r: r["index"])}
+            summary.manifest = out / manifests.slice_manifest_name(task_index, num_tasks)
+            write_json_atomic(summary.manifest, data)
+    summary.wall_seconds = time.perf_counter() - start
+    return summary
+
+
+def _execute(job: JobSpec, shards, args, workers: int, recycle_after_scans: int, ray_address: str | None):
+    """Yield (shard, record or exception) as shards finish, on the chosen executor."""
+    if not shards:
+        return
+    if ray_address is not None:
+        yield from _execute_ray(job, shards, args, ray_address, recycle_after_scans)
+        return
+    if workers <= 0:  # in this process: for debugging and profiling
+        for shard in shards:
+            yield shard, render_shard(job, shard, *args)
+        return
+    cores = os.cpu_count() or 1
+    per_child = max(1, recycle_after_scans // job.scans_per_shard)
+    context = multiprocessing.get_context("spawn")  # never fork a process that holds Dr.Jit state
+    with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                                                max_tasks_per_child=per_child, initializer=_init_worker,
+                                                initargs=(max(1, cores // workers),)) as pool:
+        futures = {pool.submit(render_shard, job, shard, *args): shard for shard in shards}
+        for future in concurrent.futures.as_completed(futures):
+            try:
+                yield futures[future], future.result()
+            except Exception as error:  # noqa: BLE001 - a dead worker breaks only its shards
+                yield futures[future], error
+
+
+def _execute_ray(job: JobSpec, shards, args, address: str, recycle_after_scans: int):
+    try:
+        import ray
+    except ImportError as error:
+        raise RenderError("--ray needs the ray package: pip install 'ray>=2.50'") from error
+    if not ray.is_initialized():
+        try:
+            if address == "local":
+                ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
+            else:
+                ray.init(address=address, log_to_driver=False)
+        except ConnectionError as error:
+            raise RenderError(f"cannot connect to a Ray cluster at {address!r}: {error}") from error
+    remote = ray.remote(max_calls=max(1, recycle_after_scans // job.scans_per_shard))(_ray_shard)
+    pending = {remote.remote(job, shard, *args): shard for shard in shards}
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1)
+        shard = pending.pop(done[0])
+        try:
+            yield shard, ray.get(done[0])
+        except Exception as error:  # noqa: BLE001
+            yield shard, error
+
+
+def _ray_shard(job, shard, *args):
+    # One Ray task per CPU (Ray's default num_cpus=1): Dr.Jit must not use every core of the node.
+    _init_worker(threads=1)
+    return render_shard(job, shard, *args)

@@ -1,0 +1,192 @@
+"""Declarative render jobs (``render_jobs/*.toml``), validated once at the edge.
+
+A job spec plus the input folders fully determine the dataset. Every field is documented where
+it is declared; an unknown section or key, or a value of the wrong type or range, is a JobError
+that names the file and the key.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .points import PointSettings
+from .schema import LOSSLESS_COMPRESSIONS
+
+
+class JobError(ValueError):
+    def __init__(self, path, key: str, reason: str):
+        self.path, self.key = Path(path), key
+        super().__init__(f"{path}: {key}: {reason}")
+
+
+@dataclass(frozen=True)
+class ImageSpec:
+    resolution: int = 256            # pixels; images are square
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    model: str = "perspective"       # "perspective" or "orthographic"
+    views_per_scan: int = 8          # view k has yaw 360 k / views_per_scan (+ jitter); yaw 0 = front
+    yaw_jitter_deg: float = 10.0     # uniform in [-j, j] added to each view's yaw
+    pitch_deg: float = 0.0           # mean camera elevation
+    pitch_jitter_deg: float = 10.0   # uniform in [-j, j] added to the pitch
+    roll_jitter_deg: float = 0.0     # uniform in [-j, j] image rotation about the optical axis
+    fov_deg: tuple[float, float] = (25.0, 35.0)  # horizontal field of view, uniform in [min, max] (perspective)
+    margin: float = 1.05             # the scan's bounding sphere x margin just fits the image
+
+
+@dataclass(frozen=True)
+class RenderSpec:
+    spp: int = 64                    # samples per pixel of the shaded RGB
+    max_depth: int = 8               # path length limit of the path tracer
+
+
+@dataclass(frozen=True)
+class LightingSpec:
+    hdri: str = "random"             # per view: "random" (seeded) or "cycle" (view k uses HDRI k mod n)
+    rotation: str = "random"         # "random": uniform in [0, 360) about +Y; "fixed": rotation_deg
+    rotation_deg: float = 0.0        # used when rotation = "fixed"
+    ev: float = 0.0                  # stops on top of each HDRI's normalisation (docs/format.md)
+    ev_jitter: float = 0.5           # uniform in [-j, j] stops added per view
+
+
+@dataclass(frozen=True)
+class ScansSpec:
+    max_faces: int = 0               # decimate scans above this many faces; 0 keeps every face
+    target_height_m: float = 0.0     # rescale every scan to this height; 0 keeps its own height
+
+
+@dataclass(frozen=True)
+class OutputSpec:
+    examples_per_shard: int = 64     # shards hold whole scans: max(1, this // views_per_scan) scans each
+    compression: str = "zip"         # EXR compression; lossless only: none, rle, zips, zip, piz
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    seed: int = 0                    # every example's seed derives from (seed, scan id, view index)
+    image: ImageSpec = field(default_factory=ImageSpec)
+    camera: CameraSpec = field(default_factory=CameraSpec)
+    render: RenderSpec = field(default_factory=RenderSpec)
+    lighting: LightingSpec = field(default_factory=LightingSpec)
+    scans: ScansSpec = field(default_factory=ScansSpec)
+    points: PointSettings = field(default_factory=PointSettings)
+    output: OutputSpec = field(default_factory=OutputSpec)
+
+    @property
+    def scans_per_shard(self) -> int:
+        return max(1, self.output.examples_per_shard // self.camera.views_per_scan)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def fingerprint(self) -> str:
+        """sha256 of the canonical JSON of every field (defaults included)."""
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+
+
+CHOICES = {
+    ("camera", "model"): ("perspective", "orthographic"),
+    ("lighting", "hdri"): ("random", "cycle"),
+    ("lighting", "rotation"): ("random", "fixed"),
+    ("output", "compression"): LOSSLESS_COMPRESSIONS,
+}
+POSITIVE = {("image", "resolution"), ("camera", "views_per_scan"), ("render", "spp"), ("render", "max_depth"),
+            ("camera", "margin"), ("output", "examples_per_shard")}
+NON_NEGATIVE = {("camera", "yaw_jitter_deg"), ("camera", "pitch_jitter_deg"), ("camera", "roll_jitter_deg"),
+                ("lighting", "ev_jitter"), ("scans", "max_faces"), ("scans", "target_height_m")}
+
+
+def _convert(path, key: str, kind, value):
+    """One TOML value -> the field's type, or JobError."""
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise JobError(path, key, f"expected an integer, got {value!r}")
+        return value
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise JobError(path, key, f"expected a number, got {value!r}")
+        return float(value)
+    if kind is str:
+        if not isinstance(value, str):
+            raise JobError(path, key, f"expected a string, got {value!r}")
+        return value
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin is tuple:
+        items = list(value) if isinstance(value, (list, tuple)) else [value]
+        if args[-1] is Ellipsis:
+            converted = tuple(_convert(path, key, args[0], v) for v in items)
+            if not converted:
+                raise JobError(path, key, "expected at least one value")
+            return converted
+        if len(items) == 1 and len(args) == 2:  # a single number stands for [x, x]
+            items = items * 2
+        if len(items) != len(args):
+            raise JobError(path, key, f"expected {len(args)} values, got {value!r}")
+        return tuple(_convert(path, key, a, v) for a, v in zip(args, items))
+    raise TypeError(f"unsupported field type {kind!r}")
+
+
+def _section(path, name: str, cls, values: dict):
+    if not isinstance(values, dict):
+        raise JobError(path, f"[{name}]", "expected a table")
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in values.items():
+        where = f"[{name}] {key}"
+        if key not in known:
+            raise JobError(path, where, f"unknown key (known: {', '.join(sorted(known))})")
+        converted = _convert(path, where, hints[key], value)
+        choices = CHOICES.get((name, key))
+        if choices and converted not in choices:
+            raise JobError(path, where, f"{converted!r} is not one of {', '.join(choices)}")
+        numbers = converted if isinstance(converted, tuple) else (converted,)
+        if (name, key) in POSITIVE and any(v <= 0 for v in numbers):
+            raise JobError(path, where, f"must be positive, got {value!r}")
+        if (name, key) in NON_NEGATIVE and any(v < 0 for v in numbers):
+            raise JobError(path, where, f"must not be negative, got {value!r}")
+        kwargs[key] = converted
+    try:
+        spec = cls(**kwargs)
+        if hasattr(spec, "validate"):
+            spec.validate()
+    except ValueError as error:
+        raise JobError(path, f"[{name}]", str(error)) from error
+    return spec
+
+
+def parse_job(data: dict, path: Path | str = "<job>") -> JobSpec:
+    hints = typing.get_type_hints(JobSpec)
+    kwargs = {}
+    for key, value in data.items():
+        if key not in hints:
+            raise JobError(path, key, f"unknown section or key (known: {', '.join(hints)})")
+        if dataclasses.is_dataclass(hints[key]):
+            kwargs[key] = _section(path, key, hints[key], value)
+        else:
+            kwargs[key] = _convert(path, key, hints[key], value)
+    job = JobSpec(**kwargs)
+    low, high = job.camera.fov_deg
+    if not 0 < low <= high < 180:
+        raise JobError(path, "[camera] fov_deg", f"needs 0 < min <= max < 180, got {list(job.camera.fov_deg)}")
+    if abs(job.camera.pitch_deg) + job.camera.pitch_jitter_deg >= 90:
+        raise JobError(path, "[camera] pitch_deg", "pitch plus its jitter must stay within (-90, 90)")
+    return job
+
+
+def load_job(path: Path) -> JobSpec:
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as error:
+        raise JobError(path, "file", f"cannot read ({error.strerror})") from error
+    except tomllib.TOMLDecodeError as error:
+        raise JobError(path, "file", f"not valid TOML ({error})") from error
+    return parse_job(data, path)

@@ -1,0 +1,113 @@
+"""Deterministic planning: which examples exist, what each one's camera and lighting are, and
+which shard holds it. A pure function of the job spec and the sorted input lists: never of the
+worker count, the order of execution, the time or a restart.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .hdri import hdri_id
+from .jobs import JobSpec
+from .scans import ScanSource
+from .shards import shard_name
+
+
+def example_seed(job_seed: int, scan_id: str, view_index: int) -> int:
+    """A 63-bit seed from (job seed, scan id, view index) alone (sha256, stable across platforms)."""
+    digest = hashlib.sha256(f"{job_seed}/{scan_id}/{view_index}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
+
+
+def example_key(scan_id: str, view_index: int) -> str:
+    return f"{scan_id}_v{view_index:03d}"
+
+
+@dataclass(frozen=True)
+class ExampleTask:
+    """Everything that varies per example; drawn from the example's own seed."""
+
+    key: str
+    scan_id: str
+    view_index: int
+    seed: int               # numpy seed of this example; Mitsuba gets seed mod 2^32
+    yaw_deg: float
+    pitch_deg: float
+    roll_deg: float
+    fov_deg: float          # perspective; orthographic framing ignores it
+    hdri_id: str | None     # None: no HDRI folder given (uniform white environment)
+    rotation_deg: float
+    ev: float
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    index: int
+    name: str
+    scan_ids: tuple[str, ...]
+    examples: tuple[ExampleTask, ...]
+
+
+@dataclass(frozen=True)
+class Plan:
+    job: JobSpec
+    scans: tuple[ScanSource, ...]
+    hdris: tuple[Path, ...]
+    shards: tuple[ShardTask, ...]
+
+    @property
+    def num_examples(self) -> int:
+        return sum(len(s.examples) for s in self.shards)
+
+    def fingerprint(self) -> str:
+        """sha256 of the job and every planned example: equal plans give equal datasets."""
+        payload = {"job": self.job.fingerprint(), "hdris": [hdri_id(p) for p in self.hdris],
+                   "shards": [[s.name, [asdict(e) for e in s.examples]] for s in self.shards]}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+    def slice(self, task_index: int, num_tasks: int) -> tuple[ShardTask, ...]:
+        """The shards of one slice of a batch array: shard i belongs to slice i mod num_tasks."""
+        if not 0 <= task_index < num_tasks:
+            raise ValueError(f"task index {task_index} is not in [0, {num_tasks})")
+        return tuple(s for s in self.shards if s.index % num_tasks == task_index)
+
+
+def plan_example(job: JobSpec, scan_id: str, view_index: int, hdri_ids: list[str]) -> ExampleTask:
+    seed = example_seed(job.seed, scan_id, view_index)
+    rng = np.random.default_rng(seed)
+    cam, light = job.camera, job.lighting
+    # Draw every value in a fixed order, whether or not it is used (a zero-width uniform still
+    # consumes its draw), so that changing one option does not reshuffle the others.
+    yaw = 360.0 * view_index / cam.views_per_scan + float(rng.uniform(-cam.yaw_jitter_deg, cam.yaw_jitter_deg))
+    pitch = cam.pitch_deg + float(rng.uniform(-cam.pitch_jitter_deg, cam.pitch_jitter_deg))
+    roll = float(rng.uniform(-cam.roll_jitter_deg, cam.roll_jitter_deg)) + 0.0
+    fov = float(rng.uniform(*cam.fov_deg))
+    pick = int(rng.integers(max(1, len(hdri_ids))))
+    rotation = float(rng.uniform(0.0, 360.0))
+    ev = light.ev + float(rng.uniform(-light.ev_jitter, light.ev_jitter))
+    if light.rotation == "fixed":
+        rotation = light.rotation_deg
+    hdri = None
+    if hdri_ids:
+        hdri = hdri_ids[pick] if light.hdri == "random" else hdri_ids[view_index % len(hdri_ids)]
+    return ExampleTask(example_key(scan_id, view_index), scan_id, view_index, seed, yaw % 360.0, pitch, roll,
+                       fov, hdri, rotation, ev)
+
+
+def make_plan(job: JobSpec, scans: list[ScanSource], hdris: list[Path]) -> Plan:
+    scans = sorted(scans, key=lambda s: s.scan_id)
+    hdris = sorted(hdris, key=hdri_id)
+    ids = [hdri_id(p) for p in hdris]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"two HDRIs share an id: {sorted(i for i in ids if ids.count(i) > 1)}")
+    per_shard = job.scans_per_shard
+    shards = []
+    for index, start in enumerate(range(0, len(scans), per_shard)):
+        group = scans[start:start + per_shard]
+        examples = tuple(plan_example(job, s.scan_id, k, ids) for s in group for k in range(job.camera.views_per_scan))
+        shards.append(ShardTask(index, shard_name(index), tuple(s.scan_id for s in group), examples))
+    return Plan(job, tuple(scans), tuple(hdris), tuple(shards))

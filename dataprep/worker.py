@@ -1,0 +1,168 @@
+"""Render one shard: every example of its scans, written as one atomic tar plus a record.
+
+Runs inside an executor's worker process (local pool, Ray task or one slice of a batch array);
+everything it needs arrives as arguments, and everything it produces is on disk under ``out``.
+The scene of a scan is built once and reused for all of its views (and HDRIs are swapped in
+place), so scene load and kernel compilation are paid once per scan, not per view.
+"""
+from __future__ import annotations
+
+import json
+import traceback
+from dataclasses import asdict
+from pathlib import Path
+
+from . import shards
+from .cameras import framed_camera
+from .canonical import canonicalise
+from .clean import clean_scan
+from .example import Lighting, render_example
+from .exr import encode_example
+from .hdri import Environment, load_environment
+from .jobs import JobSpec
+from .plan import ExampleTask, ShardTask
+from .points import sample_points
+from .scan import ScanError
+from .scans import ScanSource, load_scan
+from .scene import bounding_sphere, build_scene, vertex_normals
+from .timing import Timings
+
+RECORDS_DIR = "records"
+STAGES = {"load": ("load",), "rgb": ("shaded_rgb",), "geometry": ("front_maps", "back_maps"),
+          "points": ("points",), "write": ("encode", "write")}
+
+
+def record_path(out: Path, shard_name: str) -> Path:
+    return Path(out) / RECORDS_DIR / (shard_name.removesuffix(".tar") + ".json")
+
+
+def finished_record(out: Path, shard: ShardTask, plan_fingerprint: str) -> dict | None:
+    """The record of a shard that is complete on disk for this plan, else None."""
+    path = record_path(out, shard.name)
+    tar = Path(out) / shard.name
+    if not (path.is_file() and tar.is_file()):
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except ValueError:
+        return None
+    if record.get("plan_fingerprint") != plan_fingerprint or record.get("bytes") != tar.stat().st_size:
+        return None
+    return record
+
+
+def _failure(source: ScanSource | None, path, error: BaseException, keys) -> dict:
+    reason = error.reason if isinstance(error, ScanError) else f"{type(error).__name__}: {error}"
+    return {"scan_id": source.scan_id if source else None, "path": str(path), "reason": reason,
+            "examples": list(keys),
+            "traceback": "".join(traceback.format_exception(type(error), error, error.__traceback__))}
+
+
+def _input_checksums(source: ScanSource, scans_root: Path) -> dict[str, str]:
+    """sha256 of every file the scan may read: its folder (recursively) or, for a mesh loose in
+    the root, the mesh and the files named after it."""
+    root = Path(scans_root)
+    if source.folder.resolve() == root.resolve():
+        files = [p for p in source.folder.iterdir() if p.is_file() and p.name.startswith(source.texture_prefix)]
+    else:
+        files = [p for p in source.folder.rglob("*") if p.is_file()]
+    return {str(p.relative_to(root)): shards.file_sha256(p) for p in sorted(files)}
+
+
+class _HdriCache:
+    """HDRIs loaded once per shard; a broken one fails only the examples that use it."""
+
+    def __init__(self, hdris: dict[str, Path]):
+        self.paths, self.loaded = hdris, {}
+
+    def get(self, hdri_id: str | None) -> Environment | None:
+        if hdri_id is None:
+            return None
+        if hdri_id not in self.loaded:
+            try:
+                self.loaded[hdri_id] = load_environment(self.paths[hdri_id])
+            except ScanError as error:
+                self.loaded[hdri_id] = error
+        value = self.loaded[hdri_id]
+        if isinstance(value, ScanError):
+            raise value
+        return value
+
+
+def _camera(job: JobSpec, centre, radius: float, task: ExampleTask):
+    return framed_camera(job.camera.model, job.image.resolution, centre, radius, yaw_deg=task.yaw_deg,
+                         pitch_deg=task.pitch_deg, roll_deg=task.roll_deg, fov_deg=task.fov_deg,
+                         margin=job.camera.margin)
+
+
+def _relative(path, root) -> str:
+    try:
+        return str(Path(path).resolve().relative_to(Path(root).resolve()))
+    except ValueError:
+        return str(path)
+
+
+def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource], hdris: dict[str, Path],
+                 scans_root: Path, hdri_root: Path | None, out: Path, plan_fingerprint: str) -> dict:
+    """Render, write and record one shard; returns its record (also written to records/)."""
+    out = Path(out)
+    (out / RECORDS_DIR).mkdir(parents=True, exist_ok=True)
+    shards.remove_partials(out, shard.name)
+    timings, members, failures, checksums = Timings(), {}, [], {}
+    cache = _HdriCache(hdris)
+    for scan_id in shard.scan_ids:
+        source = sources[scan_id]
+        tasks = [t for t in shard.examples if t.scan_id == scan_id]
+        try:
+            scan = timings.measure("load", _prepare, job, source)
+            checksums[scan_id] = _input_checksums(source, scans_root)
+        except Exception as error:  # noqa: BLE001 - any failure of one scan is recorded, not fatal
+            failures.append(_failure(source, source.mesh or source.folder, error, [t.key for t in tasks]))
+            continue
+        centre, radius = bounding_sphere(scan.vertices)
+        normals = vertex_normals(scan.vertices, scan.faces)  # once per scan, for every view's points
+        scene = None
+        for task in tasks:
+            try:
+                environment = cache.get(task.hdri_id)
+                camera = _camera(job, centre, radius, task)
+                if scene is None:
+                    scene = timings.measure("load", build_scene, scan, camera, environment,
+                                            max_depth=job.render.max_depth,
+                                            constant_radiance=None if environment else 1.0)
+                if environment is not None:
+                    scene.set_environment_map(environment)
+                layers, meta = render_example(scene, scan, environment, camera,
+                                              Lighting(task.rotation_deg, task.ev), spp=job.render.spp,
+                                              seed=task.seed & 0xFFFFFFFF, example_id=task.key, timings=timings)
+                points = timings.measure("points", sample_points, scan, camera, job.points, task.seed,
+                                        normals=normals)
+                meta["seed"] = task.seed
+                meta["view"] = asdict(task)
+                meta["job_fingerprint"] = job.fingerprint()
+                meta["scan"]["source"] = _relative(scan.source, scans_root)
+                if meta["hdri"] is not None and hdri_root is not None:
+                    meta["hdri"]["source"] = _relative(meta["hdri"]["source"], hdri_root)
+                members[task.key] = timings.measure("encode", _encode, layers, meta, points, job.output.compression)
+            except Exception as error:  # noqa: BLE001
+                where = error.path if isinstance(error, ScanError) else source.mesh  # the HDRI or the scan
+                failures.append(_failure(source, where, error, [task.key]))
+    tar = out / shard.name
+    sha, size = timings.measure("write", shards.write_shard, tar, members)
+    record = {"shard": shard.name, "index": shard.index, "plan_fingerprint": plan_fingerprint,
+              "examples": sorted(members), "count": len(members), "sha256": sha, "bytes": size,
+              "failures": failures, "inputs": checksums,
+              "seconds": {stage: sum(timings.seconds.get(p, 0.0) for p in passes) for stage, passes in STAGES.items()}}
+    shards.write_json_atomic(record_path(out, shard.name), record)
+    return record
+
+
+def _prepare(job: JobSpec, source: ScanSource):
+    scan = clean_scan(load_scan(source), max_faces=job.scans.max_faces or None)
+    return canonicalise(scan, **source.frame, target_height=job.scans.target_height_m or None)
+
+
+def _encode(layers, meta, points, compression) -> dict[str, bytes]:
+    return {"exr": encode_example(layers, compression),
+            "json": (json.dumps(meta, indent=1, sort_keys=True) + "\n").encode(),
+            "npz": shards.encode_npz(points)}
