@@ -5,6 +5,8 @@
     dataprep demo --out out/demo                  # synth + 4 views + previews, end to end
     dataprep render --scans DIR --hdri DIR [--job render_jobs/default.toml] [--out out/render]
     dataprep merge-manifests out/render            # after all slices of a batch array finished
+    dataprep verify out/render                     # manifest vs shards, format and value checks
+    dataprep preview out/render --out preview.png  # contact sheet of the first examples
 """
 from __future__ import annotations
 
@@ -16,6 +18,8 @@ from pathlib import Path
 
 from .scan import ScanError
 from .execute import RenderError
+from .exr import ExrError
+from .shards import ShardError
 from .jobs import JobError
 from .variant import VariantError
 from .views import ViewSettings, render_scan_file
@@ -128,6 +132,15 @@ def main(argv: list[str] | None = None) -> int:
     p = commands.add_parser("merge-manifests", help="join the slice manifests of a batch-array job")
     p.add_argument("out", type=Path)
 
+    p = commands.add_parser("verify", help="check a dataset folder against its manifest and the format")
+    p.add_argument("out", type=Path, help="dataset folder (with manifest.json)")
+    p.add_argument("--quiet", action="store_true", help="only the summary line and the exit code")
+
+    p = commands.add_parser("preview", help="contact sheet PNG of the first examples of a shard or dataset")
+    p.add_argument("source", type=Path, help="a shard .tar or a dataset folder")
+    p.add_argument("--out", type=Path, required=True, help="PNG file to write")
+    p.add_argument("--max-examples", type=_positive_int, default=4)
+
     args = parser.parse_args(argv)
     try:
         if args.command == "synth":
@@ -147,10 +160,25 @@ def main(argv: list[str] | None = None) -> int:
             print(f"demo done in {time.perf_counter() - start:.1f} s; look at {args.out / 'examples'}/*.png")
         elif args.command == "render":
             return _render(args)
+        elif args.command == "verify":
+            from .verify import verify_dataset
+            report = verify_dataset(args.out)
+            if not args.quiet:
+                for line in report.problems:
+                    print(f"problem: {line}")
+                for line in report.warnings:
+                    print(f"warning: {line}")
+            print(f"{args.out}: {report.shards} shards, {report.examples} examples, "
+                  f"{len(report.problems)} problems, {len(report.warnings)} warnings")
+            return 0 if report.ok else 1
+        elif args.command == "preview":
+            from .shard_preview import write_dataset_preview
+            keys = write_dataset_preview(args.source, args.out, args.max_examples)
+            print(f"wrote {args.out} ({len(keys)} examples: {', '.join(keys)})")
         elif args.command == "merge-manifests":
             from .manifest import merge_slice_manifests
             print(f"wrote {merge_slice_manifests(args.out)}")
-    except (ScanError, VariantError, JobError, RenderError) as error:
+    except (ScanError, VariantError, JobError, RenderError, ShardError, ExrError, ValueError) as error:
         print(f"dataprep: {error}", file=sys.stderr)
         return 2
     return 0

@@ -57,6 +57,29 @@ def solid_angle_mean_luminance(radiance: np.ndarray) -> float:
     return float((luminance.mean(axis=1) * weights).sum() / weights.sum())
 
 
+def _read_exr(path: Path) -> np.ndarray:
+    """RGB of an EXR with the OpenEXR package. Not with mi.Bitmap: measured on Mitsuba 3.9.1, its
+    EXR reader deadlocks when Dr.Jit runs with one thread (our pool's workers do), and it cannot
+    read HTJ2K-compressed files."""
+    import OpenEXR
+
+    with OpenEXR.File(str(path), separate_channels=True) as exr:
+        channels = {name: np.asarray(ch.pixels) for name, ch in exr.channels().items()}
+    for prefix in ("", *sorted({n.rsplit(".", 1)[0] + "." for n in channels if "." in n})):
+        names = [f"{prefix}{c}" for c in "RGB"]
+        if all(n in channels for n in names):
+            return np.stack([channels[n].astype(np.float32) for n in names], axis=-1)
+        if f"{prefix}Y" in channels:  # a luminance-only map
+            return np.repeat(channels[f"{prefix}Y"].astype(np.float32)[..., None], 3, axis=-1)
+    raise ScanError(path, f"HDRI has no R, G, B (or Y) channels (has {sorted(channels)[:6]})")
+
+
+def _read_with_mitsuba(path: Path) -> np.ndarray:
+    mi = mitsuba()
+    bitmap = mi.Bitmap(str(path)).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, srgb_gamma=False)
+    return np.array(bitmap, dtype=np.float32)
+
+
 def load_environment(path: Path) -> Environment:
     """Read an .exr or .hdr equirectangular map; ScanError names the file and what is wrong."""
     path = Path(path)
@@ -64,12 +87,11 @@ def load_environment(path: Path) -> Environment:
         raise ScanError(path, "HDRI file does not exist")
     if path.suffix.lower() not in HDRI_SUFFIXES:
         raise ScanError(path, f"HDRI must be one of {HDRI_SUFFIXES}")
-    mi = mitsuba()
     try:
-        bitmap = mi.Bitmap(str(path)).convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32,
-                                               srgb_gamma=False)
-        radiance = np.array(bitmap, dtype=np.float32)
-    except Exception as error:  # Mitsuba raises RuntimeError with its own wording
+        radiance = _read_exr(path) if path.suffix.lower() == ".exr" else _read_with_mitsuba(path)
+    except ScanError:
+        raise
+    except Exception as error:  # OpenEXR and Mitsuba raise RuntimeError/OSError with their own wording
         raise ScanError(path, f"unreadable HDRI ({str(error).strip().splitlines()[-1][:200]})") from error
     if radiance.ndim != 3 or radiance.shape[0] < 2 or radiance.shape[1] < 4:
         raise ScanError(path, f"HDRI has shape {radiance.shape}, expected an (H, W, 3) image")

@@ -1,0 +1,395 @@
+"""Check a rendered dataset folder against its manifest and against docs/format.md.
+
+``verify_dataset(out)`` reads ``out/manifest.json`` and every shard it lists, and returns a
+:class:`VerifyReport`. It never raises on bad data: every unreadable, mismatched or
+out-of-range thing becomes one line of ``report.problems``. numpy + OpenEXR + the standard
+library only, like the readers in shards.py.
+
+Message format: ``"<file>: <what is wrong>"`` or, for one example, ``"<file>: <key>: <what>"``,
+where ``<file>`` is the name relative to the dataset folder (``manifest.json``,
+``shard-000003.tar``). Where pixels are at fault the message gives how many and the first
+one as ``(row, col)``.
+
+Problems (``report.ok`` is False):
+
+- ``manifest.json`` missing, not JSON, or not the expected layout (then the ``*.tar`` on disk
+  are still decoded and value-checked, without the manifest comparisons);
+- a listed shard that is missing, whose size or sha256 differs from the manifest, whose tar
+  example keys (in order) differ from the manifest's ``examples`` or ``count``, or that cannot
+  be read as a tar; an example key that appears twice (in one shard or across shards);
+- a visible ``*.tar`` in the folder that the manifest does not list (readers that glob
+  ``*.tar`` would take it in);
+- an example that does not decode, lacks a schema layer, has the wrong resolution (the job's
+  ``image.resolution``), wrong ``schema_version``/``example_id``/camera size/job fingerprint in
+  its JSON, wrong or missing point arrays, or any value outside docs/format.md (see
+  :func:`check_layers` and :func:`check_points`).
+
+Warnings (``report.warnings``; ``report.ok`` stays True): hidden ``.<name>.<pid>.partial``
+files (what an interrupted writer leaves; they never carry a final name, so no reader takes
+them, and the next render of that shard removes them), failures recorded in the manifest (the
+dataset is consistent but lacks those examples), and point arrays not in ``POINT_ARRAYS``.
+"""
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .exr import ExrError, decode_example
+from .manifest import MANIFEST
+from .points import POINT_ARRAYS
+from .schema import LAYERS, OBSERVATION_LAYERS, SCHEMA_VERSION
+from .shards import ShardError, decode_npz, file_sha256, iter_members, EXTENSIONS
+
+NORMAL_TOLERANCE = 1e-2        # |n| - 1 for half-precision normal maps
+POINT_NORMAL_TOLERANCE = 1e-3  # |n| - 1 for float32 point normals
+DEPTH_ORDER_TOLERANCE = 1e-4   # depth_front <= depth_back + this (metres)
+
+
+@dataclass
+class VerifyReport:
+    problems: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    examples: int = 0      # examples read from the shards (whether or not they passed)
+    shards: int = 0        # shard files opened
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def _first(bad: np.ndarray) -> str:
+    """' (N pixels, first at (row, col))' for a boolean (H, W) image of faults."""
+    rows, cols = np.nonzero(bad)
+    return f"{len(rows)} pixels, first at ({rows[0]}, {cols[0]})"
+
+
+def check_layers(layers: dict[str, np.ndarray], resolution: int | None = None) -> list[str]:
+    """What is wrong with one example's decoded layers (messages without file or key)."""
+    problems = []
+    missing = [layer.name for layer in LAYERS if layer.name not in layers]
+    if missing:
+        return [f"EXR lacks layers {missing}"]
+    shapes = {name: layers[name].shape[:2] for name in layers}
+    shape = shapes["mask"]
+    if any(s != shape for s in shapes.values()):
+        return [f"layers differ in size: {shapes}"]
+    if resolution is not None and shape != (resolution, resolution):
+        problems.append(f"resolution {shape[1]}x{shape[0]}, the job's image.resolution is {resolution}")
+    finite = True
+    for layer in LAYERS:
+        ok = np.isfinite(layers[layer.name]).all(axis=-1)
+        if not ok.all():
+            problems.append(f"{layer.name} is not finite at {_first(~ok)}")
+            finite = False
+    if not finite:
+        return problems  # the value checks below would only repeat the NaNs
+    mask = layers["mask"][..., 0]
+    binary = (mask == 0) | (mask == 1)
+    if not binary.all():
+        problems.append(f"mask is not 0 or 1 at {_first(~binary)} (value {mask[~binary][0]:g})")
+    fg, bg = mask == 1, mask == 0
+    for side in ("front", "back"):
+        normal = layers[f"normal_{side}"]
+        off = np.abs(np.linalg.norm(normal, axis=-1) - 1) > NORMAL_TOLERANCE
+        bad = fg & off
+        if bad.any():
+            length = float(np.linalg.norm(normal[bad][0]))
+            problems.append(f"normal_{side} is not unit length where mask = 1 at {_first(bad)} (|n| = {length:.4f})")
+        albedo = layers[f"albedo_{side}"]
+        bad = fg & ((albedo < 0) | (albedo > 1)).any(axis=-1)
+        if bad.any():
+            problems.append(f"albedo_{side} is outside [0, 1] where mask = 1 at {_first(bad)}")
+    front, back = layers["depth_front"][..., 0], layers["depth_back"][..., 0]
+    bad = fg & ~(front > 0)
+    if bad.any():
+        problems.append(f"depth_front is not > 0 where mask = 1 at {_first(bad)} (value {front[bad][0]:g})")
+    bad = fg & (front > back + DEPTH_ORDER_TOLERANCE)
+    if bad.any():
+        problems.append(f"depth_back < depth_front where mask = 1 at {_first(bad)} "
+                        f"(front {front[bad][0]:.6g}, back {back[bad][0]:.6g})")
+    for layer in OBSERVATION_LAYERS:
+        bad = bg & (layers[layer.name] != layer.background).any(axis=-1)
+        if bad.any():
+            problems.append(f"{layer.name} is not background ({layer.background:g}) where mask = 0 at {_first(bad)}")
+    rgb, alpha = layers["rgb"][..., :3], layers["rgb"][..., 3]
+    bad = (alpha < 0) | (alpha > 1)
+    if bad.any():
+        problems.append(f"rgb.A is outside [0, 1] at {_first(bad)} (value {alpha[bad][0]:g})")
+    bad = (rgb < 0).any(axis=-1)
+    if bad.any():
+        problems.append(f"rgb is negative at {_first(bad)}")
+    bad = (alpha == 0) & (rgb != 0).any(axis=-1)
+    if bad.any():
+        problems.append(f"rgb is not premultiplied: non-zero where rgb.A = 0 at {_first(bad)}")
+    return problems
+
+
+_SHAPES = {name: shape for name, _, shape, _ in POINT_ARRAYS}
+_DTYPES = {name: np.dtype(dtype) for name, dtype, _, _ in POINT_ARRAYS}
+
+
+def check_points(points: dict[str, np.ndarray], settings: dict | None = None) -> tuple[list[str], list[str]]:
+    """(problems, warnings) of one example's point arrays; ``settings`` is the job's ``points``
+    table (``surface``, ``near_per_sigma``, ``sigmas_m``, ``uniform``) when known."""
+    problems, warnings = [], []
+    missing = [name for name in _SHAPES if name not in points]
+    if missing:
+        problems.append(f"npz lacks arrays {missing}")
+    extra = sorted(set(points) - set(_SHAPES))
+    if extra:
+        warnings.append(f"npz has arrays not in POINT_ARRAYS: {extra}")
+    counts: dict[str, int] = {}  # "Ns" / "Nn" -> length
+    good = {}
+    for name, shape in _SHAPES.items():
+        if name not in points:
+            continue
+        array = points[name]
+        symbol = shape.strip("()").split(",")[0].strip()
+        want_3 = shape.replace(" ", "").endswith(",3)")
+        if array.dtype != _DTYPES[name]:
+            problems.append(f"npz {name} is {array.dtype}, expected {_DTYPES[name]}")
+            continue
+        if (want_3 and (array.ndim != 2 or array.shape[1] != 3)) or (not want_3 and array.ndim != 1):
+            problems.append(f"npz {name} has shape {array.shape}, expected {shape}")
+            continue
+        if counts.setdefault(symbol, len(array)) != len(array):
+            problems.append(f"npz {name} has {len(array)} rows, other {symbol} arrays have {counts[symbol]}")
+            continue
+        good[name] = array
+    if settings is not None:
+        try:
+            expected = {"Ns": int(settings["surface"]),
+                        "Nn": len(settings["sigmas_m"]) * int(settings["near_per_sigma"]) + int(settings["uniform"])}
+        except (KeyError, TypeError, ValueError):
+            expected = {}
+        for symbol, n in counts.items():
+            if symbol in expected and n != expected[symbol]:
+                problems.append(f"npz has {n} {symbol} points, the job's [points] asks for {expected[symbol]}")
+    for name, array in good.items():
+        if array.dtype.kind == "f" and not np.isfinite(array).all():
+            problems.append(f"npz {name} is not finite in {int((~np.isfinite(array)).any(axis=-1).sum())} rows")
+            good[name] = None
+    if good.get("surface_normal") is not None:
+        off = np.abs(np.linalg.norm(good["surface_normal"], axis=1) - 1) > POINT_NORMAL_TOLERANCE
+        if off.any():
+            problems.append(f"npz surface_normal is not unit length in {int(off.sum())} rows "
+                            f"(first {int(np.argmax(off))})")
+    for name in ("surface_albedo", "near_albedo"):
+        if good.get(name) is not None and ((good[name] < 0) | (good[name] > 1)).any():
+            problems.append(f"npz {name} is outside [0, 1]")
+    if good.get("near_inside") is not None and (good["near_inside"] > 1).any():
+        problems.append(f"npz near_inside is not 0 or 1 in {int((good['near_inside'] > 1).sum())} rows")
+    if good.get("near_kind") is not None and settings is not None and isinstance(settings.get("sigmas_m"), list):
+        kinds = len(settings["sigmas_m"])
+        if (good["near_kind"] > kinds).any():
+            problems.append(f"npz near_kind exceeds {kinds} (len(sigmas_m))")
+    return problems, warnings
+
+
+def check_meta(key: str, meta, resolution: int | None, job_fingerprint: str | None) -> list[str]:
+    if not isinstance(meta, dict):
+        return ["JSON is not an object"]
+    problems = []
+    if meta.get("schema_version") != SCHEMA_VERSION:
+        problems.append(f"JSON schema_version is {meta.get('schema_version')!r}, expected {SCHEMA_VERSION!r}")
+    if meta.get("example_id") != key:
+        problems.append(f"JSON example_id is {meta.get('example_id')!r}, not the member key")
+    camera = meta.get("camera")
+    if resolution is not None and isinstance(camera, dict):
+        if (camera.get("width"), camera.get("height")) != (resolution, resolution):
+            problems.append(f"JSON camera is {camera.get('width')}x{camera.get('height')}, "
+                            f"the job's image.resolution is {resolution}")
+    elif not isinstance(camera, dict):
+        problems.append("JSON has no camera")
+    if job_fingerprint is not None and meta.get("job_fingerprint") != job_fingerprint:
+        problems.append(f"JSON job_fingerprint {str(meta.get('job_fingerprint'))[:12]} is not the manifest's "
+                        f"{job_fingerprint[:12]}")
+    return problems
+
+
+def _strip(message: str, path: Path) -> str:
+    """A ShardError/ExrError message without its leading absolute path (we prefix the name)."""
+    text = str(message)
+    for prefix in (f"{path}:", str(path)):
+        if text.startswith(prefix):
+            return text[len(prefix):].lstrip(": ")
+    return text
+
+
+class _Context:
+    def __init__(self, out: Path, report: VerifyReport, manifest: dict | None):
+        self.out, self.report = out, report
+        job = manifest.get("job") if isinstance(manifest, dict) else None
+        job = job if isinstance(job, dict) else {}
+        resolution = (job.get("image") or {}).get("resolution") if isinstance(job.get("image"), dict) else None
+        self.resolution = resolution if isinstance(resolution, int) else None
+        points = job.get("points")
+        self.points = points if isinstance(points, dict) else None
+        fingerprint = manifest.get("job_fingerprint") if isinstance(manifest, dict) else None
+        self.fingerprint = fingerprint if isinstance(fingerprint, str) else None
+        self.seen: dict[str, str] = {}  # example key -> shard name
+
+
+def _check_example(ctx: _Context, name: str, key: str, members: dict[str, bytes]) -> None:
+    report = ctx.report
+    where = f"{name}: {key}"
+    if key in ctx.seen:
+        report.problems.append(f"{where}: key appears twice (also in {ctx.seen[key]})")
+    else:
+        ctx.seen[key] = name
+    missing = [ext for ext in EXTENSIONS if ext not in members]
+    if missing:
+        report.problems.append(f"{where}: lacks members {[f'{key}.{e}' for e in missing]}")
+    if "exr" in members:
+        try:
+            layers = decode_example(members["exr"], f"{key}.exr")
+        except (ExrError, ValueError, OSError) as error:
+            report.problems.append(f"{where}: {error}")
+        else:
+            report.problems.extend(f"{where}: {p}" for p in check_layers(layers, ctx.resolution))
+    if "json" in members:
+        try:
+            meta = json.loads(members["json"])
+        except ValueError as error:
+            report.problems.append(f"{where}: {key}.json does not parse ({error})")
+        else:
+            report.problems.extend(f"{where}: {p}" for p in check_meta(key, meta, ctx.resolution, ctx.fingerprint))
+    if "npz" in members:
+        try:
+            points = decode_npz(members["npz"])
+        except Exception as error:  # noqa: BLE001 - zipfile/np.load raise many types on garbage
+            report.problems.append(f"{where}: {key}.npz does not load ({type(error).__name__}: {error})")
+        else:
+            problems, warnings = check_points(points, ctx.points)
+            report.problems.extend(f"{where}: {p}" for p in problems)
+            report.warnings.extend(f"{where}: {w}" for w in warnings)
+
+
+def _check_shard(ctx: _Context, name: str, entry: dict | None) -> None:
+    """Decode every example of one shard; compare with its manifest entry when given."""
+    report, path = ctx.report, ctx.out / name
+    if not path.is_file():
+        report.problems.append(f"{name}: listed in the manifest but missing")
+        return
+    report.shards += 1
+    if entry is not None:
+        size = path.stat().st_size
+        if entry.get("bytes") != size:
+            report.problems.append(f"{name}: size {size} bytes, the manifest says {entry.get('bytes')}")
+        else:
+            try:
+                sha = file_sha256(path)
+            except OSError as error:
+                report.problems.append(f"{name}: cannot read ({error})")
+                return
+            if sha != entry.get("sha256"):
+                report.problems.append(f"{name}: sha256 {sha[:16]}... differs from the manifest's "
+                                       f"{str(entry.get('sha256'))[:16]}...")
+    keys = []
+    try:
+        for key, members in iter_members(path):
+            keys.append(key)
+            report.examples += 1
+            try:
+                _check_example(ctx, name, key, members)
+            except Exception as error:  # noqa: BLE001 - a verifier reports, it does not crash
+                report.problems.append(f"{name}: {key}: unexpected {type(error).__name__} while checking: {error}")
+    except (ShardError, OSError, ValueError) as error:
+        report.problems.append(f"{name}: {_strip(error, path)}")
+    if entry is None:
+        return
+    listed = entry.get("examples")
+    if not isinstance(listed, list):
+        report.problems.append(f"{name}: the manifest entry has no examples list")
+    elif keys != listed:
+        extra = [k for k in keys if k not in listed]
+        absent = [k for k in listed if k not in keys]
+        detail = []
+        if extra:
+            detail.append(f"not in the manifest: {extra[:5]}")
+        if absent:
+            detail.append(f"in the manifest but not in the tar: {absent[:5]}")
+        if not detail:
+            detail.append("same keys in another order")
+        report.problems.append(f"{name}: tar example keys differ from the manifest ({'; '.join(detail)})")
+    if entry.get("count") != len(keys):
+        report.problems.append(f"{name}: tar holds {len(keys)} example(s), "
+                               f"the manifest's count is {entry.get('count')}")
+    if isinstance(listed, list) and entry.get("count") != len(listed):
+        report.problems.append(f"{name}: the manifest's count {entry.get('count')} is not the length of its "
+                               f"examples list ({len(listed)})")
+
+
+_SAFE_NAME = re.compile(r"^[^/\\.][^/\\]*\.tar$")
+
+
+def _load_manifest(out: Path, report: VerifyReport) -> dict | None:
+    path = out / MANIFEST
+    if not path.is_file():
+        report.problems.append(f"{MANIFEST}: missing")
+        return None
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        report.problems.append(f"{MANIFEST}: does not parse ({error})")
+        return None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("shards"), list) \
+            or not all(isinstance(s, dict) for s in manifest["shards"]):
+        report.problems.append(f"{MANIFEST}: not a dataset manifest (no list of shards)")
+        return None
+    job = manifest.get("job")
+    resolution = job.get("image", {}).get("resolution") if isinstance(job, dict) and \
+        isinstance(job.get("image"), dict) else None
+    if not isinstance(resolution, int):
+        report.problems.append(f"{MANIFEST}: no job.image.resolution, image sizes are not checked")
+    return manifest
+
+
+def verify_dataset(out: Path) -> VerifyReport:
+    """Check ``out`` (a dataset folder with manifest.json); never raises on bad data."""
+    out = Path(out)
+    report = VerifyReport()
+    if not out.is_dir():
+        report.problems.append(f"{out}: not a folder")
+        return report
+    manifest = _load_manifest(out, report)
+    ctx = _Context(out, report, manifest)
+    on_disk = sorted(p.name for p in out.glob("*.tar") if not p.name.startswith("."))
+    if manifest is None:
+        for name in on_disk:  # still say what is wrong inside them
+            _check_shard(ctx, name, None)
+        return report
+    listed = []
+    for entry in manifest["shards"]:
+        name = entry.get("name")
+        if not isinstance(name, str) or not _SAFE_NAME.match(name):
+            report.problems.append(f"{MANIFEST}: shard name {name!r} is not a plain .tar file name")
+            continue
+        if name in listed:
+            report.problems.append(f"{name}: listed twice in the manifest")
+            continue
+        listed.append(name)
+        _check_shard(ctx, name, entry)
+    for name in on_disk:
+        if name not in listed:
+            report.problems.append(f"{name}: a tar in the dataset folder that the manifest does not list")
+    total = sum(s.get("count") for s in manifest["shards"] if isinstance(s.get("count"), int))
+    if manifest.get("num_examples") != total:
+        report.problems.append(f"{MANIFEST}: num_examples is {manifest.get('num_examples')}, "
+                               f"the shards' counts add up to {total}")
+    failures = manifest.get("failures") or []
+    if isinstance(failures, list) and failures:
+        failed = [k for f in failures if isinstance(f, dict) for k in (f.get("examples") or [])]
+        report.warnings.append(f"{MANIFEST}: {len(failures)} recorded failures ({len(failed)} examples not "
+                               f"rendered)")
+        for key in failed:
+            if key in ctx.seen:
+                report.problems.append(f"{ctx.seen[key]}: {key}: recorded as failed in the manifest but present")
+    for leftover in sorted(out.glob(".*.partial")):
+        report.warnings.append(f"{leftover.name}: leftover of an interrupted writer (not data; delete it "
+                               f"or re-run the render)")
+    return report
