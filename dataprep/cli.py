@@ -2,7 +2,7 @@
 
     dataprep synth --out data/synth               # a synthetic person + HDRI
     dataprep view --scan data/synth/scans/synth_person --hdri data/synth/hdri/synth_sky.exr --out out/v
-    dataprep demo --out out/demo                  # synth + 4 views + previews, end to end
+    dataprep demo --out out/demo                  # synth -> render -> verify -> preview, end to end
     dataprep render --scans DIR --hdri DIR [--job render_jobs/default.toml] [--out out/render]
     dataprep merge-manifests out/render            # after all slices of a batch array finished
     dataprep verify out/render                     # manifest vs shards, format and value checks
@@ -96,6 +96,28 @@ def _render(args) -> int:
     return 0
 
 
+def _demo(args) -> int:
+    """The main job end to end on the procedural person: what the README's first command runs."""
+    from .execute import run_job
+    from .jobs import JobSpec, load_job
+    from .shard_preview import write_dataset_preview
+    from .synth import write_synth_inputs
+    from .verify import verify_dataset
+
+    start = time.perf_counter()
+    scans, hdris = write_synth_inputs(args.out / "inputs")
+    dataset = args.out / "dataset"
+    summary = run_job(load_job(args.job) if args.job else JobSpec(), scans, hdris, dataset, workers=1)
+    report = verify_dataset(dataset)
+    for line in report.problems:
+        print(f"problem: {line}", file=sys.stderr)
+    preview = write_dataset_preview(dataset, args.out / "preview.png", max_examples=4)
+    print(json.dumps({"dataset": str(dataset), "examples": summary.examples, "failures": len(summary.failures),
+                      "verify_problems": len(report.problems), "preview": str(args.out / "preview.png"),
+                      "previewed": preview, "seconds": round(time.perf_counter() - start, 1)}, indent=1))
+    return 0 if summary.ok and report.ok else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="dataprep", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -110,9 +132,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     _add_view_settings(p)
 
-    p = commands.add_parser("demo", help="synth + view end to end on the bundled synthetic data")
+    p = commands.add_parser("demo", help="synth -> render -> verify -> preview on the bundled synthetic data")
     p.add_argument("--out", type=Path, default=Path("out/demo"))
-    _add_view_settings(p)
+    p.add_argument("--job", type=Path, default=None, help="TOML job spec; default: built-in (= render_jobs/default.toml)")
 
     p = commands.add_parser("render", help="render a dataset of WebDataset EXR shards from a job spec")
     p.add_argument("--scans", type=Path, required=True, help="folder of scans (one subfolder or mesh each)")
@@ -151,13 +173,7 @@ def main(argv: list[str] | None = None) -> int:
             timings = render_scan_file(args.scan, args.hdri, args.out, _yaws(args.views), _settings(args))
             _report(args.out, timings, args.views)
         elif args.command == "demo":
-            from .synth import write_synth_inputs
-            start = time.perf_counter()
-            scans, hdris = write_synth_inputs(args.out / "inputs")
-            timings = render_scan_file(scans / "synth_person", hdris / "synth_sky.exr", args.out / "examples",
-                                       _yaws(args.views), _settings(args))
-            _report(args.out / "examples", timings, args.views)
-            print(f"demo done in {time.perf_counter() - start:.1f} s; look at {args.out / 'examples'}/*.png")
+            return _demo(args)
         elif args.command == "render":
             return _render(args)
         elif args.command == "verify":

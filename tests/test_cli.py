@@ -151,15 +151,16 @@ def test_model_inspect_prints_every_layer_and_the_14_channel_observation_set(vie
     assert lines[9].strip() == f"observation set x0: ({RESOLUTION}, {RESOLUTION}, 14) (14 channels)"
 
 
-def test_demo_writes_inputs_and_examples(tmp_path, capsys):
+def test_demo_renders_verifies_and_previews_a_dataset(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert dataprep_cli.main(["demo", "--out", str(out), "--resolution", "16", "--spp", "1", "--views", "1"]) == 0
-    stdout = capsys.readouterr().out
+    job = Path(__file__).resolve().parents[1] / "render_jobs" / "ci_tiny.toml"
+    assert dataprep_cli.main(["demo", "--out", str(out), "--job", str(job)]) == 0
+    report = json.loads(capsys.readouterr().out)
     assert (out / "inputs" / "scans" / "synth_person" / "synth_person.obj").is_file()
     assert (out / "inputs" / "hdri" / "synth_sky.exr").is_file()
-    assert sorted(p.name for p in (out / "examples").iterdir()) == [
-        "synth_person_v000.exr", "synth_person_v000.json", "synth_person_v000.png"]
-    assert f"look at {out / 'examples'}/*.png" in stdout
+    assert (out / "dataset" / "manifest.json").is_file() and (out / "preview.png").is_file()
+    assert report["examples"] == 2 and report["verify_problems"] == 0
+    assert report["previewed"] == ["synth_person_v000", "synth_person_v001"]
 
 
 # -------------------------------------------------------------------------------- bad input
