@@ -90,8 +90,14 @@ def _render(args) -> int:
         print(f"dataprep: failed: {failure['path']}: {failure['reason']} ({len(failure['examples'])} examples)",
               file=sys.stderr)
     if not summary.ok:
+        hint = []
+        if summary.broken_shards:
+            hint.append("re-run the same command to retry the broken shards")
+        if summary.failures:
+            hint.append("failures are final for this plan: fix the input, then delete the shards that "
+                        "hold it (records/ names them) and re-run")
         print(f"dataprep: {len(summary.failures)} failures, {len(summary.broken_shards)} broken shards "
-              f"(re-run the same command to retry broken shards)", file=sys.stderr)
+              f"({'; '.join(hint)})", file=sys.stderr)
         return 1
     return 0
 

@@ -103,7 +103,12 @@ def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *
     scans_root = Path(scans_root).resolve()
     hdri_root = Path(hdri_root).resolve() if hdri_root else None
     out = Path(out)
-    plan = make_plan(job, discover_scans(scans_root), discover_hdris(hdri_root) if hdri_root else [])
+    hdris = discover_hdris(hdri_root) if hdri_root else []
+    if hdri_root and not hdris:
+        raise RenderError(f"{hdri_root}: no .exr or .hdr files (leave out --hdri for a uniform white environment)")
+    from .variant import mitsuba
+    mitsuba()  # an unusable variant is refused here, before any shard is planned or recorded
+    plan = make_plan(job, discover_scans(scans_root), hdris)
     if not plan.shards:
         raise RenderError(f"{scans_root}: no scans found")
     out.mkdir(parents=True, exist_ok=True)
@@ -120,8 +125,8 @@ def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *
             records.append(record)
     summary.skipped_shards = len(records)
     sources = {s.scan_id: s for s in plan.scans}
-    hdris = {hdri_id(p): p for p in plan.hdris}
-    args = (sources, hdris, scans_root, hdri_root, out, fingerprint)
+    hdri_paths = {hdri_id(p): p for p in plan.hdris}
+    args = (sources, hdri_paths, scans_root, hdri_root, out, fingerprint)
     bar = tqdm(total=sum(len(s.examples) for s in scope), initial=sum(r["count"] for r in records),
                unit="ex", desc=f"render {out.name}", disable=not progress, smoothing=0.1)
     try:
@@ -172,8 +177,8 @@ def _execute(job: JobSpec, shards, args, workers: int, recycle_after_scans: int,
         for future in concurrent.futures.as_completed(futures):
             try:
                 yield futures[future], future.result()
-            except Exception as error:  # noqa: BLE001 - a dead worker breaks only its shards
-                yield futures[future], error
+            except Exception as error:  # noqa: BLE001 - a dead worker breaks the pool's unfinished shards;
+                yield futures[future], error  # they get no record, so a re-run renders them again
 
 
 def _execute_ray(job: JobSpec, shards, args, address: str, recycle_after_scans: int):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -112,6 +113,8 @@ def _convert(path, key: str, kind, value):
     if kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise JobError(path, key, f"expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise JobError(path, key, f"must be a finite number, got {value!r}")
         return float(value)
     if kind is str:
         if not isinstance(value, str):

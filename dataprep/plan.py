@@ -86,7 +86,8 @@ def plan_example(job: JobSpec, scan_id: str, view_index: int, hdri_ids: list[str
     pitch = cam.pitch_deg + float(rng.uniform(-cam.pitch_jitter_deg, cam.pitch_jitter_deg))
     roll = float(rng.uniform(-cam.roll_jitter_deg, cam.roll_jitter_deg)) + 0.0
     fov = float(rng.uniform(*cam.fov_deg))
-    pick = int(rng.integers(max(1, len(hdri_ids))))
+    # One uniform draw whatever the number of HDRIs (rng.integers(1) would consume none).
+    pick = min(int(rng.uniform() * len(hdri_ids)), max(0, len(hdri_ids) - 1))
     rotation = float(rng.uniform(0.0, 360.0))
     ev = light.ev + float(rng.uniform(-light.ev_jitter, light.ev_jitter))
     if light.rotation == "fixed":

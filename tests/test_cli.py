@@ -216,3 +216,103 @@ def test_usage_errors_exit_2_through_argparse(capsys):
         dataprep_cli.main(["view", "--out", "x"])                   # --scan is required
     assert exit_info.value.code == 2
     assert "the following arguments are required: --scan" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ render, verify, preview
+
+ROOT = Path(__file__).resolve().parents[1]
+CI_TINY = ROOT / "render_jobs" / "ci_tiny.toml"
+
+
+@pytest.fixture(scope="module")
+def rendered(synth_root, tmp_path_factory):
+    """`dataprep render` of render_jobs/ci_tiny.toml on the synthetic person, in-process
+    (--workers 0): (dataset folder, argv, rc, stdout, stderr)."""
+    out = tmp_path_factory.mktemp("render") / "dataset"
+    argv = ["render", "--scans", str(synth_root / "scans"), "--hdri", str(synth_root / "hdri"),
+            "--job", str(CI_TINY), "--out", str(out), "--workers", "0", "--no-progress"]
+    return out, argv, *run_captured(dataprep_cli.main, argv)
+
+
+@pytest.fixture(scope="module")
+def dataset(rendered) -> Path:
+    out, _, code, _, err = rendered
+    assert code == 0, err
+    return out
+
+
+def test_render_writes_shard_records_job_and_manifest_and_exits_0(rendered):
+    out, _, code, stdout, err = rendered
+    assert code == 0 and err == ""
+    summary = json.loads(stdout)
+    assert summary["out"] == str(out) and summary["manifest"] == str(out / "manifest.json")
+    assert summary["examples"] == 2 and summary["rendered_shards"] == 1 and summary["skipped_shards"] == 0
+    assert summary["failures"] == 0 and summary["broken_shards"] == []
+    assert set(summary["seconds_per_stage"]) == {"load", "rgb", "geometry", "points", "write"}
+    assert sorted(p.name for p in out.iterdir()) == ["job.json", "manifest.json", "records", "shard-000000.tar"]
+    assert [p.name for p in (out / "records").iterdir()] == ["shard-000000.json"]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["num_examples"] == 2
+    assert [s["examples"] for s in manifest["shards"]] == [["synth_person_v000", "synth_person_v001"]]
+
+
+def test_render_rerun_skips_the_finished_shard(rendered):
+    out, argv, code, _, err = rendered
+    assert code == 0, err
+    before = (out / "shard-000000.tar").read_bytes()
+    code, stdout, err = run_captured(dataprep_cli.main, argv)
+    assert code == 0, err
+    summary = json.loads(stdout)
+    assert summary["skipped_shards"] == 1 and summary["rendered_shards"] == 0 and summary["examples"] == 2
+    assert (out / "shard-000000.tar").read_bytes() == before
+
+
+def test_verify_exits_0_on_a_good_dataset(dataset, capsys):
+    assert dataprep_cli.main(["verify", str(dataset)]) == 0
+    assert capsys.readouterr().out.strip() == f"{dataset}: 1 shards, 2 examples, 0 problems, 0 warnings"
+
+
+def test_verify_exits_1_naming_a_deleted_shard(dataset, tmp_path, capsys):
+    broken = tmp_path / "broken"
+    shutil.copytree(dataset, broken)
+    (broken / "shard-000000.tar").unlink()
+    assert dataprep_cli.main(["verify", str(broken)]) == 1
+    lines = capsys.readouterr().out.splitlines()
+    assert "problem: shard-000000.tar: listed in the manifest but missing" in lines
+    assert lines[-1] == f"{broken}: 0 shards, 0 examples, 1 problems, 0 warnings"
+
+
+def test_preview_writes_the_contact_sheet_png(dataset, tmp_path, capsys):
+    from PIL import Image
+    from dataprep.shard_preview import sheet_size
+
+    png = tmp_path / "sheets" / "preview.png"
+    assert dataprep_cli.main(["preview", str(dataset), "--out", str(png), "--max-examples", "1"]) == 0
+    assert capsys.readouterr().out.strip() == f"wrote {png} (1 examples: synth_person_v000)"
+    with Image.open(png) as image:
+        assert image.format == "PNG" and image.size == sheet_size(1, 32, 32)
+
+
+def test_render_with_an_unknown_job_key_exits_2_naming_file_and_key(synth_root, tmp_path, capsys):
+    job = tmp_path / "typo.toml"
+    job.write_text("[camera]\nview_per_scan = 4\n")
+    out = tmp_path / "out"
+    argv = ["render", "--scans", str(synth_root / "scans"), "--job", str(job), "--out", str(out), "--no-progress"]
+    assert dataprep_cli.main(argv) == 2
+    captured = capsys.readouterr()
+    assert captured.err.startswith(f"dataprep: {job}: [camera] view_per_scan: unknown key (known: ")
+    assert captured.out == "" and not out.exists()
+
+
+def test_render_task_index_without_num_tasks_exits_2(synth_root, tmp_path, capsys):
+    out = tmp_path / "out"
+    argv = ["render", "--scans", str(synth_root / "scans"), "--out", str(out), "--task-index", "0"]
+    assert dataprep_cli.main(argv) == 2
+    assert capsys.readouterr().err.strip() == "dataprep: --task-index and --num-tasks go together"
+    assert not out.exists()
+
+
+def test_merge_manifests_without_slice_manifests_exits_2(dataset, capsys):
+    assert dataprep_cli.main(["merge-manifests", str(dataset)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"dataprep: {dataset}: no slice manifests (manifest.slice-*-of-*.json)")
