@@ -102,10 +102,13 @@ def _render(args) -> int:
     return 0
 
 
+DEMO_JOB = Path(__file__).resolve().parents[1] / "render_jobs" / "train_tiny.toml"
+
+
 def _demo(args) -> int:
     """The main job end to end on the procedural person: what the README's first command runs."""
     from .execute import run_job
-    from .jobs import JobSpec, load_job
+    from .jobs import load_job
     from .shard_preview import write_dataset_preview
     from .synth import write_synth_inputs
     from .verify import verify_dataset
@@ -113,14 +116,23 @@ def _demo(args) -> int:
     start = time.perf_counter()
     scans, hdris = write_synth_inputs(args.out / "inputs")
     dataset = args.out / "dataset"
-    summary = run_job(load_job(args.job) if args.job else JobSpec(), scans, hdris, dataset, workers=1)
+    summary = run_job(load_job(args.job), scans, hdris, dataset, workers=1)
     report = verify_dataset(dataset)
     for line in report.problems:
         print(f"problem: {line}", file=sys.stderr)
     preview = write_dataset_preview(dataset, args.out / "preview.png", max_examples=4)
-    print(json.dumps({"dataset": str(dataset), "examples": summary.examples, "failures": len(summary.failures),
-                      "verify_problems": len(report.problems), "preview": str(args.out / "preview.png"),
-                      "previewed": preview, "seconds": round(time.perf_counter() - start, 1)}, indent=1))
+    result = {"dataset": str(dataset), "examples": summary.examples, "failures": len(summary.failures),
+              "broken_shards": len(summary.broken_shards), "verify_problems": len(report.problems),
+              "preview": str(args.out / "preview.png"), "previewed": preview}
+    if args.train_steps > 0 and summary.ok and report.ok:
+        from model.config import tiny
+        from model.train import train
+        trained = train(tiny(), dataset, args.out / "run", max_steps=args.train_steps)
+        first, last = trained["history"][0], trained["history"][-1]
+        result["training"] = {"steps": trained["step"], "checkpoint": trained["checkpoint"],
+                              "loss_first": round(first["loss"], 4), "loss_last": round(last["loss"], 4)}
+    result["seconds"] = round(time.perf_counter() - start, 1)
+    print(json.dumps(result, indent=1))
     return 0 if summary.ok and report.ok else 1
 
 
@@ -138,9 +150,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     _add_view_settings(p)
 
-    p = commands.add_parser("demo", help="synth -> render -> verify -> preview on the bundled synthetic data")
+    p = commands.add_parser("demo", help="synth -> render -> verify -> preview -> train on the bundled synthetic data")
     p.add_argument("--out", type=Path, default=Path("out/demo"))
-    p.add_argument("--job", type=Path, default=None, help="TOML job spec; default: built-in (= render_jobs/default.toml)")
+    p.add_argument("--job", type=Path, default=DEMO_JOB, help="TOML job spec (default: render_jobs/train_tiny.toml)")
+    p.add_argument("--train-steps", type=int, default=50, help="steps of `model train --config tiny`; 0 skips training")
 
     p = commands.add_parser("render", help="render a dataset of WebDataset EXR shards from a job spec")
     p.add_argument("--scans", type=Path, required=True, help="folder of scans (one subfolder or mesh each)")

@@ -1,10 +1,13 @@
 """`model` command line. Thin: parses arguments and calls library functions.
 
-    model inspect out/demo/examples/synth_person_v000.exr
+    model inspect EXAMPLE.exr
+    model train --shards out/ds --config tiny --out runs/tiny [--resume] [--max-steps N]
+    torchrun --nproc_per_node 2 -m model.cli train --shards out/ds --config tiny --out runs/ddp
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -36,13 +39,36 @@ def main(argv: list[str] | None = None) -> int:
     commands = parser.add_subparsers(dest="command", required=True)
     p = commands.add_parser("inspect", help="summarise example EXRs as the model's reader sees them")
     p.add_argument("exr", type=Path, nargs="+")
+    p = commands.add_parser("train", help="train DiffHuman on rendered shards")
+    p.add_argument("--shards", required=True, help="dataset folder, glob or brace pattern of shard .tar files")
+    p.add_argument("--config", default="tiny", help="'tiny', 'paper' or a TOML file (preset + overrides)")
+    p.add_argument("--out", type=Path, required=True, help="run folder: checkpoint.pt, metrics.jsonl, config.json")
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (default: config)")
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda when available)")
+    p.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     try:
-        for path in args.exr:
-            print(inspect(path))
-    except ExrError as error:
+        if args.command == "inspect":
+            for path in args.exr:
+                print(inspect(path))
+        elif args.command == "train":
+            from .config import load_config
+            from .train import train
+            cfg = load_config(args.config)
+            result = train(cfg, args.shards, args.out, resume=args.resume, max_steps=args.max_steps,
+                           progress=not args.no_progress, device=args.device)
+            last = result["history"][-1] if result["history"] else {}
+            print(json.dumps({"step": result["step"], "checkpoint": result["checkpoint"],
+                              "last": {k: round(v, 5) for k, v in last.items() if isinstance(v, float)}}, indent=1))
+    except (ExrError, ValueError) as error:
         print(f"model: {error}", file=sys.stderr)
         return 2
+    except RuntimeError as error:
+        if type(error).__name__ != "NonFiniteLoss":
+            raise
+        print(f"model: {error}", file=sys.stderr)
+        return 3
     return 0
 
 

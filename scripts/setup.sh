@@ -24,6 +24,12 @@ fi
 
 PYTHON=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
-.venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
-.venv/bin/python -m pip install -q --disable-pip-version-check -e '.[test]' 2>&1 | grep -v "^WARNING: Location" || true
+# pip's output without this machine's noise about missing local index folders; pip's own exit
+# status still fails the script (pipefail), only grep's "nothing left to print" is ignored.
+pip_install() { .venv/bin/python -m pip install -q --disable-pip-version-check "$@" 2>&1 | { grep -v "^WARNING: Location" || true; }; }
+pip_install --upgrade pip
+# torch first and pinned: 2.13.0 is a CPU build on local disk here; an unpinned resolve would
+# download a multi-GB CUDA build. With it installed, the project's "torch>=2.3" adds nothing.
+pip_install torch==2.13.0
+pip_install -e '.[test]'
 .venv/bin/python -c "import dataprep.variant as v; mi = v.mitsuba(); print('setup: mitsuba', mi.__version__, 'variant', mi.variant())"

@@ -154,7 +154,7 @@ def test_model_inspect_prints_every_layer_and_the_14_channel_observation_set(vie
 def test_demo_renders_verifies_and_previews_a_dataset(tmp_path, capsys):
     out = tmp_path / "demo"
     job = Path(__file__).resolve().parents[1] / "render_jobs" / "ci_tiny.toml"
-    assert dataprep_cli.main(["demo", "--out", str(out), "--job", str(job)]) == 0
+    assert dataprep_cli.main(["demo", "--out", str(out), "--job", str(job), "--train-steps", "0"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert (out / "inputs" / "scans" / "synth_person" / "synth_person.obj").is_file()
     assert (out / "inputs" / "hdri" / "synth_sky.exr").is_file()

@@ -1,0 +1,165 @@
+"""Model and training configuration: dataclasses with one comment per field, two presets
+(``paper`` from the DiffHuman paper, ``tiny`` for these 2-core CPUs) and TOML overrides.
+
+    model train --config tiny            # preset
+    model train --config my.toml         # preset = "tiny" | "paper" key, then any field overrides
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    resolution: int = 64                 # training image size (pixels, square); must equal the shards' resolution
+    g_channels: tuple[int, ...] = (16, 32, 64)   # g's encoder widths per level (the paper: 64 doubling to 512)
+    h_channels: tuple[int, ...] = (16, 32)       # h's encoder widths per level (the paper: 64 doubling to 128)
+    feature_dim: int = 32                # g's pixel-aligned feature size (the paper: 256)
+    time_dim: int = 64                   # timestep embedding size shared by g, h and s
+    light_dim: int = 16                  # illumination code l(I) from g's bottleneck
+    f_hidden: int = 64                   # width of the SDF/albedo MLP f
+    f_layers: int = 4                    # hidden layers of f
+    pe_frequencies: int = 6              # positional encoding octaves of the 3D point in f
+    s_hidden: int = 32                   # width of the shading MLP s
+    init_radius: float = 0.3             # geometric init: f starts as a sphere of this radius (normalised units)
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    timesteps: int = 1000                # T
+    schedule: str = "linear"             # "linear" (DDPM betas 1e-4 .. 2e-2) or "cosine" (Nichol & Dhariwal)
+    beta_start: float = 1e-4             # linear schedule
+    beta_end: float = 2e-2               # linear schedule
+    cond_dropout: float = 0.0            # probability of dropping I (classifier-free guidance; paper: 0.2)
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    patch: int = 16                      # side of the random patch rendered by sphere tracing (paper: 32)
+    patches_per_example: int = 1         # patches per training example and step
+    trace_steps: int = 32                # sphere-tracing iterations (paper: ~30 to converge)
+    trace_epsilon: float = 1e-3          # |SDF| below which a ray has converged (normalised units)
+    grad_clamp: float = 0.1              # |grad f . v| is clamped to at least this in the implicit hit gradient
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    # Weights: the paper's supplementary Table (loss summary).
+    vlb_render: float = 1.0
+    vlb_generate: float = 1.0
+    shaded_render: float = 1.0
+    shaded_generate: float = 1.0
+    surface_sdf: float = 1.0
+    surface_albedo: float = 0.2
+    surface_normal: float = 0.2
+    near_inout: float = 0.2
+    near_albedo: float = 0.2
+    eikonal: float = 0.05
+    inout_sharpness: float = 50.0        # BCE logit = -sharpness * d (d in normalised units; inside d < 0)
+    surface_points: int = 512            # on-surface points drawn per example and step
+    near_points: int = 512               # near-surface points drawn per example and step
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    batch_size: int = 2                  # examples per step per process
+    lr: float = 3e-4                     # AdamW peak learning rate
+    weight_decay: float = 0.0            # AdamW
+    warmup_steps: int = 50               # linear warm-up to lr
+    max_steps: int = 300                 # total optimiser steps
+    grad_clip: float = 1.0               # global gradient-norm clip
+    ema_decay: float = 0.999             # EMA of the weights (used for sampling)
+    checkpoint_every: int = 100          # steps between atomic checkpoints
+    log_every: int = 10                  # steps between JSONL log lines
+    seed: int = 0                        # torch/numpy seed (per rank: seed + rank)
+    num_workers: int = 0                 # DataLoader worker processes
+    shuffle_buffer: int = 64             # examples in the streaming shuffle buffer
+    bf16: bool = True                    # bf16 autocast for the U-Nets on CUDA (never on CPU)
+
+
+@dataclass(frozen=True)
+class Config:
+    preset: str = "tiny"
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def tiny() -> Config:
+    """Trains on these 2-core CPUs in minutes at 32x32 or 64x64."""
+    return Config()
+
+
+def paper() -> Config:
+    """The paper's sizes (Sec. Implementation Details): g and h are U-Nets with 13 encoder-decoder
+    layers (6 down, bottleneck, 6 up), filters doubling from 64 to 512 (g) and to 128 (h); g
+    outputs 256-d pixel-aligned features at 512x512; 32x32 render patches; CFG dropout 0.2."""
+    return Config(
+        preset="paper",
+        network=NetworkConfig(resolution=512, g_channels=(64, 128, 256, 512, 512, 512),
+                              h_channels=(64, 128, 128, 128, 128, 128), feature_dim=256, time_dim=256,
+                              light_dim=64, f_hidden=512, f_layers=8, s_hidden=256),
+        render=RenderConfig(patch=32, patches_per_example=1, trace_steps=32),
+        diffusion=DiffusionConfig(cond_dropout=0.2),
+        loss=LossConfig(surface_points=8192, near_points=8192),
+        train=TrainConfig(batch_size=4, lr=1e-4, warmup_steps=2000, max_steps=500_000, checkpoint_every=5000,
+                          log_every=100, num_workers=8, shuffle_buffer=2000),
+    )
+
+
+PRESETS = {"tiny": tiny, "paper": paper}
+
+
+class ConfigError(ValueError):
+    pass
+
+
+def _override(cls, base, values: dict, where: str):
+    hints = typing.get_type_hints(cls)
+    changes = {}
+    for key, value in values.items():
+        if key not in hints:
+            raise ConfigError(f"{where}: unknown key {key!r} (known: {', '.join(hints)})")
+        kind = hints[key]
+        if dataclasses.is_dataclass(kind):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}.{key}: expected a table")
+            changes[key] = _override(kind, getattr(base, key), value, f"{where}.{key}")
+            continue
+        origin = typing.get_origin(kind)
+        if origin is tuple:
+            if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+                raise ConfigError(f"{where}.{key}: expected a list of integers, got {value!r}")
+            value = tuple(value)
+        elif kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        elif not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise ConfigError(f"{where}.{key}: expected {kind.__name__}, got {value!r}")
+        changes[key] = value
+    return dataclasses.replace(base, **changes)
+
+
+def load_config(name_or_path: str) -> Config:
+    """A preset name, or a TOML file with an optional ``preset`` key plus overrides."""
+    if name_or_path in PRESETS:
+        return PRESETS[name_or_path]()
+    path = Path(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as error:
+        raise ConfigError(f"{path}: cannot read ({error.strerror}); presets are {', '.join(PRESETS)}") from error
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: not valid TOML ({error})") from error
+    preset = data.pop("preset", "tiny")
+    if preset not in PRESETS:
+        raise ConfigError(f"{path}: preset {preset!r} is not one of {', '.join(PRESETS)}")
+    return _override(Config, PRESETS[preset](), data, str(path))

@@ -1,0 +1,86 @@
+"""DiffHuman: the four networks of the paper and the two ways to denoise an observation set.
+
+    generate:  x0_bar = h(g(x_t, I, t))                                  (paper eq. 6)
+    render:    x0_hat = render(S(x_t, I), pi), S = {p : f(p; g(x_t, I, t)) = 0}   (paper eq. 4)
+    shade:     C = A^F ⊙ s(N^F, l(I), t)                                  (paper eq. 5)
+
+All tensors are channels-first images (B, C, H, W) in the normalised units of model.normalise;
+3D points are in the camera frame in metres. ``render_pixels`` traces front and back surfaces
+along the same pixel rays (the data's inverted z-buffer), differentiably (IDR).
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .config import Config
+from .fields import ConditionedField, SDFField, ShadingNet
+from .normalise import ALBEDO, DEPTH_HALF_RANGE_M, DEPTHS, NORMALS
+from .tracing import implicit_points, trace_front_and_back
+from .unet import FeatureNet, GeneratorNet
+
+OBS_CHANNELS = 14
+
+
+class DiffHuman(nn.Module):
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        self.g = FeatureNet(cfg.network)
+        self.h = GeneratorNet(cfg.network)
+        self.f = SDFField(cfg.network)
+        self.s = ShadingNet(cfg.network)
+
+    def forward(self, batch: dict, diffusion, cfg: Config, generator: torch.Generator) -> dict:
+        """Every loss term for one batch (model.losses). Training calls the model through this
+        forward so that DistributedDataParallel sees one forward and one backward per step."""
+        from .losses import training_losses
+        return training_losses(self, batch, diffusion, cfg, generator)
+
+    # -- the paper's building blocks -------------------------------------------------------
+    def features(self, x_t, image, t):
+        """g: (features (B, F, H, W), light code (B, L), timestep embedding (B, T))."""
+        return self.g(x_t, image, t)
+
+    def generate(self, features, t):
+        """h: x0_bar (B, 14, H, W) in [-1, 1]."""
+        return self.h(features, t)
+
+    def field(self, features, K, z_ref) -> ConditionedField:
+        """f conditioned on one batch of pixel-aligned features and cameras."""
+        return ConditionedField(self.f, features, K, z_ref)
+
+    def shade(self, albedo01, normals, light, t_emb):
+        """C = A ⊙ s(N, l, t); albedo01 and normals channels-last (B, ..., 3)."""
+        return albedo01 * self.s(normals, light, t_emb)
+
+    # -- render: sphere tracing the implicit surface ----------------------------------------
+    def render_pixels(self, field: ConditionedField, K, z_ref, uv):
+        """Trace front and back surfaces through pixel coordinates uv (B, R, 2).
+
+        Returns x0_hat values (B, R, 14) in normalised units, hit masks (B, R) for front and back,
+        and the differentiable front albedo and normals used for shading. Rays run in fp32 (the
+        paper's f and tracing never use reduced precision).
+        """
+        rc = self.cfg.render
+        with torch.autocast(device_type=uv.device.type, enabled=False):
+            z_near = z_ref - DEPTH_HALF_RANGE_M
+            z_far = z_ref + DEPTH_HALF_RANGE_M
+            sdf = lambda p: field(p)[0]  # noqa: E731 - tracing needs only the distance
+            traced = trace_front_and_back(sdf, K, uv, z_near, z_far, rc.trace_steps, rc.trace_epsilon)
+            origin = torch.zeros_like(traced.directions)
+            out = []
+            # Both hits are parameterised by the distance from the camera centre along the same
+            # pixel ray (the back trace ran toward the camera from the far side).
+            for t in (traced.t_front, traced.t_back):
+                points = implicit_points(sdf, origin, traced.directions, t, rc.grad_clamp)
+                _, albedo, grad = field.sdf_and_gradient(points)
+                out.append((points, albedo, torch.nn.functional.normalize(grad, dim=-1)))
+            hit_front = traced.hit_front
+            hit_back = traced.hit_back & hit_front  # background in every map where the front misses
+            values = torch.zeros(*uv.shape[:2], OBS_CHANNELS, device=uv.device, dtype=traced.directions.dtype)
+            for side, (points, albedo, normals) in enumerate(out):
+                values[..., ALBEDO[side]] = 2 * albedo - 1
+                values[..., NORMALS[side]] = normals
+                values[..., DEPTHS[side]] = ((points[..., 2] - z_ref[:, None]) / DEPTH_HALF_RANGE_M)[..., None]
+        return values, hit_front, hit_back, out[0][1], out[0][2]

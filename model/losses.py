@@ -1,0 +1,140 @@
+"""The training objective: the paper's supplementary loss table, one small function per term.
+
+    L = 1.0 L_VLB^render + 1.0 L_VLB^generate + 1.0 L_shaded^render + 1.0 L_shaded^generate
+      + 1.0 on-surface SDF + 0.2 on-surface albedo + 0.2 on-surface normals
+      + 0.2 near-surface in/out (BCE) + 0.2 near-surface albedo + 0.05 Eikonal
+
+Image terms are means over foreground pixels (mask 1) and channels; 3D terms are means over
+points. docs/model.md maps each term to the paper's equation.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from .config import Config
+from .diffhuman import DiffHuman
+from .diffusion import Diffusion
+from .normalise import ALBEDO, NORMALS
+
+TERMS = ("vlb_render", "vlb_generate", "shaded_render", "shaded_generate", "surface_sdf", "surface_albedo",
+         "surface_normal", "near_inout", "near_albedo", "eikonal")
+
+
+def masked_mse(prediction, target, mask):
+    """Mean squared error over the pixels (or rays) where mask > 0, averaged over channels.
+    prediction/target (B, ..., C) channels-last, mask (B, ...)."""
+    weight = mask.to(prediction.dtype).unsqueeze(-1)
+    count = weight.sum() * prediction.shape[-1]
+    return ((prediction - target) ** 2 * weight).sum() / count.clamp(min=1.0)
+
+
+def surface_sdf_loss(d):                      # on-surface points lie on the zero level set
+    return d.abs().mean()
+
+
+def albedo_loss(predicted01, target01):      # L1 on albedo in [0, 1]
+    return (predicted01 - target01).abs().mean()
+
+
+def normal_loss(grad, target):                # 1 - cos between the SDF gradient and the true normal
+    return (1.0 - F.cosine_similarity(grad, target, dim=-1)).mean()
+
+
+def inout_loss(d, inside, sharpness):         # BCE on sign: inside (label 1) where d < 0
+    return F.binary_cross_entropy_with_logits(-sharpness * d, inside)
+
+
+def eikonal_loss(grad):                       # |grad f| = 1 everywhere (Gropp et al. 2020)
+    return ((grad.norm(dim=-1) - 1.0) ** 2).mean()
+
+
+def shading_inputs(x0_like):
+    """Front albedo in [0, 1] and unit front normals (channels-last) from an x0-like tensor."""
+    albedo = (x0_like[..., ALBEDO[0]] + 1) / 2
+    normals = F.normalize(x0_like[..., NORMALS[0]], dim=-1)
+    return albedo, normals
+
+
+def channels_last(x):
+    return x.permute(0, 2, 3, 1)
+
+
+def foreground_patches(mask, patch: int, count: int, generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixel coordinates (B, count * patch^2, 2) of ``count`` patch x patch windows per example,
+    each centred on a random foreground pixel (clamped inside the image), and their (rows, cols)."""
+    b, _, h, w = mask.shape
+    rows, cols = [], []
+    for i in range(b):
+        fg = torch.nonzero(mask[i, 0] > 0)
+        if len(fg) == 0:
+            fg = torch.tensor([[h // 2, w // 2]])
+        picks = fg[torch.randint(len(fg), (count,), generator=generator)]
+        r0 = (picks[:, 0] - patch // 2).clamp(0, h - patch)
+        c0 = (picks[:, 1] - patch // 2).clamp(0, w - patch)
+        grid = torch.arange(patch)
+        rows.append((r0[:, None, None] + grid[None, :, None]).expand(-1, patch, patch).reshape(-1))
+        cols.append((c0[:, None, None] + grid[None, None, :]).expand(-1, patch, patch).reshape(-1))
+    return torch.stack(rows), torch.stack(cols)
+
+
+def gather_pixels(image_cl, rows, cols):
+    """image (B, H, W, C) at (B, R) rows/cols -> (B, R, C)."""
+    batch = torch.arange(image_cl.shape[0], device=image_cl.device)[:, None]
+    return image_cl[batch, rows, cols]
+
+
+def training_losses(model: DiffHuman, batch: dict, diffusion: Diffusion, cfg: Config,
+                    generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """Every term of the loss table for one batch (unweighted), keyed as in TERMS."""
+    x0, mask, image, K, z_ref = (batch[k] for k in ("x0", "mask", "image", "K", "z_ref"))
+    b = x0.shape[0]
+    device = x0.device
+    t = diffusion.sample_t(b, generator).to(device)
+    noise = torch.randn(x0.shape, generator=generator).to(device)
+    x_t = diffusion.q_sample(x0, t, mask, noise)
+    condition = image
+    if cfg.diffusion.cond_dropout > 0:  # classifier-free guidance: sometimes no image at all
+        drop = torch.rand(b, generator=generator).to(device) < cfg.diffusion.cond_dropout
+        condition = torch.where(drop.view(-1, 1, 1, 1), torch.zeros_like(image), image)
+
+    use_bf16 = cfg.train.bf16 and device.type == "cuda"
+    with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_bf16):
+        features, light, t_emb = model.features(x_t, condition, t)
+        x0_bar = model.generate(features, t)
+    features, light, t_emb, x0_bar = features.float(), light.float(), t_emb.float(), x0_bar.float()
+
+    fg = mask[:, 0] > 0
+    x0_cl, image01 = channels_last(x0), (channels_last(image) + 1) / 2
+    losses = {"vlb_generate": masked_mse(channels_last(x0_bar), x0_cl, fg)}
+    albedo_bar, normals_bar = shading_inputs(channels_last(x0_bar))
+    shaded_bar = model.shade(albedo_bar, normals_bar, light, t_emb)
+    losses["shaded_generate"] = masked_mse(shaded_bar, image01, fg)
+
+    # render: sphere-trace random foreground patches (paper: 32x32) of the implicit surface.
+    rc = cfg.render
+    rows, cols = foreground_patches(mask, rc.patch, rc.patches_per_example, generator)
+    rows, cols = rows.to(device), cols.to(device)
+    uv = torch.stack([cols, rows], dim=-1).to(x0.dtype)  # OpenCV pixel coordinates (u = column)
+    field = model.field(features, K, z_ref)
+    x0_hat, hit_front, hit_back, albedo_hat, normals_hat = model.render_pixels(field, K, z_ref, uv)
+    patch_fg = gather_pixels(fg.unsqueeze(-1).float(), rows, cols)[..., 0] > 0
+    losses["vlb_render"] = masked_mse(x0_hat, gather_pixels(x0_cl, rows, cols), patch_fg & hit_front & hit_back)
+    shaded_hat = model.shade(albedo_hat, normals_hat, light, t_emb)
+    losses["shaded_render"] = masked_mse(shaded_hat, gather_pixels(image01, rows, cols), patch_fg & hit_front)
+
+    # Deterministic 3D losses on the ground-truth point samples (camera frame, metres).
+    d_s, a_s, grad_s = field.sdf_and_gradient(batch["surface_xyz"])
+    d_n, a_n, grad_n = field.sdf_and_gradient(batch["near_xyz"])
+    lc = cfg.loss
+    losses["surface_sdf"] = surface_sdf_loss(d_s)
+    losses["surface_albedo"] = albedo_loss(a_s, batch["surface_albedo"])
+    losses["surface_normal"] = normal_loss(grad_s, batch["surface_normal"])
+    losses["near_inout"] = inout_loss(d_n, batch["near_inside"], lc.inout_sharpness)
+    losses["near_albedo"] = albedo_loss(a_n, batch["near_albedo"])
+    losses["eikonal"] = eikonal_loss(torch.cat([grad_s, grad_n], dim=1))
+    return losses
+
+
+def weighted_total(losses: dict[str, torch.Tensor], cfg: Config) -> torch.Tensor:
+    return sum(getattr(cfg.loss, name) * value for name, value in losses.items())

@@ -1,0 +1,13 @@
+"""Run by tests/test_train.py under `torchrun --nproc_per_node 2`: trains a few steps with DDP
+(gloo on the CPU) and writes each rank's parameter digest to OUT/rank<r>.json."""
+import json
+import sys
+from pathlib import Path
+
+from model.config import load_config
+from model.train import train
+
+shards, config, out = sys.argv[1], sys.argv[2], Path(sys.argv[3])
+result = train(load_config(config), shards, out, max_steps=int(sys.argv[4]), progress=False, device="cpu")
+(out / f"rank{result['rank']}.json").write_text(json.dumps({"digest": result["param_sha256"], "step": result["step"],
+                                                             "loss": [h["loss"] for h in result["history"]]}))

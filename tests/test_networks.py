@@ -1,0 +1,231 @@
+"""Networks g, h (model.unet) and f, s (model.fields): shapes, gradient flow, geometric init, sampling.
+
+    .venv/bin/python -m pytest tests/test_networks.py -q -s     # -s prints the parameter counts
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from model.config import NetworkConfig, paper, tiny
+from model.fields import (ConditionedField, PositionalEncoding, SDFField, ShadingNet, count_parameters, project,
+                          sample_features)
+from model.normalise import DEPTH_HALF_RANGE_M
+from model.unet import FeatureNet, GeneratorNet, timestep_embedding
+
+CFG = tiny().network
+B = 2
+
+
+def camera(size: int, fov_deg: float = 30.0, batch: int = B, dtype=torch.float32) -> torch.Tensor:
+    """dataprep.cameras.perspective's K: principal point at the image centre, pixel centres at integers."""
+    fx = (size / 2) / math.tan(math.radians(fov_deg) / 2)
+    K = torch.tensor([[fx, 0.0, (size - 1) / 2], [0.0, fx, (size - 1) / 2], [0.0, 0.0, 1.0]], dtype=dtype)
+    return K.expand(batch, 3, 3).clone()
+
+
+def all_grads_nonzero(module: torch.nn.Module) -> list[str]:
+    """Names of parameters whose gradient is missing or exactly zero (empty list = all flow)."""
+    return [name for name, p in module.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
+
+
+def inputs(cfg: NetworkConfig = CFG, batch: int = B):
+    torch.manual_seed(0)
+    r = cfg.resolution
+    return torch.randn(batch, 14, r, r), torch.rand(batch, 3, r, r) * 2 - 1, torch.randint(0, 1000, (batch,))
+
+
+# --- timestep embedding and U-Nets -----------------------------------------------------------------------------
+
+def test_timestep_embedding():
+    emb = timestep_embedding(torch.tensor([0, 1, 999]), 64)
+    assert emb.shape == (3, 64)
+    assert torch.equal(emb[0, :32], torch.ones(32)) and torch.equal(emb[0, 32:], torch.zeros(32))   # cos 0, sin 0
+    assert (emb[1] - emb[2]).abs().max() > 0.1
+    assert timestep_embedding(torch.tensor([5]), 7).shape == (1, 7)
+
+
+def test_unet_shapes_and_gradient_flow():
+    g, h = FeatureNet(CFG), GeneratorNet(CFG)
+    x_t, image, t = inputs()
+    features, light, t_emb = g(x_t, image, t)
+    assert features.shape == (B, CFG.feature_dim, CFG.resolution, CFG.resolution)
+    assert light.shape == (B, CFG.light_dim) and t_emb.shape == (B, CFG.time_dim)
+    assert torch.equal(t_emb, g.time_embedding(t))
+    x0_bar = h(features, t)
+    assert x0_bar.shape == (B, 14, CFG.resolution, CFG.resolution)
+    assert x0_bar.abs().max() <= 1.0
+
+    torch.manual_seed(1)
+    # Random projections rather than sums, so no output can cancel its own gradient.
+    loss_g = (features * torch.randn_like(features)).sum() + (light * torch.randn_like(light)).sum()
+    loss_g.backward(retain_graph=True)
+    assert all_grads_nonzero(g) == []
+    g.zero_grad()
+    (x0_bar * torch.randn_like(x0_bar)).sum().backward()
+    assert all_grads_nonzero(h) == []
+    # h's loss reaches all of g through the features (hybrid diffusion), except the light head l(I), which only
+    # the shading losses train.
+    assert all_grads_nonzero(g) == ["light.weight", "light.bias"]
+
+
+def test_resolution_must_divide():
+    with pytest.raises(ValueError, match=r"resolution.*g_channels"):
+        FeatureNet(dataclasses.replace(CFG, resolution=62))            # g_channels has 3 levels: needs 4 | 62
+    with pytest.raises(ValueError, match="h_channels"):
+        GeneratorNet(dataclasses.replace(CFG, resolution=68, h_channels=(8, 8, 8, 8)))     # needs 8 | 68
+    g = FeatureNet(dataclasses.replace(CFG, resolution=32))
+    with pytest.raises(ValueError, match="g_channels"):
+        g(torch.zeros(1, 14, 30, 32), torch.zeros(1, 3, 30, 32), torch.zeros(1, dtype=torch.long))
+
+
+# --- f: encoding, projection, sampling --------------------------------------------------------------------------
+
+def test_positional_encoding():
+    pe = PositionalEncoding(2)
+    p = torch.tensor([[0.25, -0.5, 1.0]])
+    out = pe(p)
+    assert pe.dim == 15 and out.shape == (1, 15)
+    expected = torch.cat([p, torch.sin(math.pi * p), torch.sin(2 * math.pi * p),
+                          torch.cos(math.pi * p), torch.cos(2 * math.pi * p)], dim=-1)
+    torch.testing.assert_close(out, expected)
+
+
+def test_project_matches_pinhole():
+    K = torch.tensor([[[100.0, 0.0, 31.5], [0.0, 120.0, 30.0], [0.0, 0.0, 1.0]],
+                      [[50.0, 0.0, 10.0], [0.0, 50.0, 20.0], [0.0, 0.0, 1.0]]])
+    p = torch.tensor([[[0.2, -0.1, 2.0], [0.0, 0.0, 3.0]], [[0.2, -0.1, 2.0], [1.0, 2.0, 4.0]]])
+    uv = project(p, K)
+    expected = torch.tensor([[[100 * 0.1 + 31.5, 120 * -0.05 + 30.0], [31.5, 30.0]],
+                             [[50 * 0.1 + 10.0, 50 * -0.05 + 20.0], [50 * 0.25 + 10.0, 50 * 0.5 + 20.0]]])
+    torch.testing.assert_close(uv, expected)
+    ortho = project(p, K, orthographic=True)
+    torch.testing.assert_close(ortho[0, 0], torch.tensor([100 * 0.2 + 31.5, 120 * -0.1 + 30.0]))
+
+
+def test_sample_features_exact_and_bilinear():
+    H, W = 4, 5
+    fm = torch.arange(2 * 2 * H * W, dtype=torch.float32).reshape(2, 2, H, W) ** 1.5   # not linear in u, v
+    vv, uu = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    uv = torch.stack([uu, vv], dim=-1).reshape(1, -1, 2).float().expand(2, -1, -1)
+    out = sample_features(fm, uv)                                   # (2, H*W, 2)
+    torch.testing.assert_close(out, fm.flatten(2).transpose(1, 2))  # integer pixel centres: exact
+
+    f = fm[1, 0]
+    uv = torch.tensor([[[0.5, 0.0], [0.5, 0.5], [1.25, 2.0], [4.0, 3.0], [-5.0, -5.0], [2.0, 10.0]]])
+    out = sample_features(fm[1:], uv)[0, :, 0]
+    expected = torch.stack([
+        (f[0, 0] + f[0, 1]) / 2,
+        (f[0, 0] + f[0, 1] + f[1, 0] + f[1, 1]) / 4,
+        0.75 * f[2, 1] + 0.25 * f[2, 2],
+        f[3, 4],                                                    # the last pixel centre is inside
+        torch.tensor(0.0), torch.tensor(0.0),                       # outside the image: zeros
+    ])
+    torch.testing.assert_close(out, expected)
+
+
+# --- f: geometric init, gradients -------------------------------------------------------------------------------
+
+def conditioned(cfg: NetworkConfig = CFG, dtype=torch.float32, z_ref: float = 2.5):
+    torch.manual_seed(0)
+    f = SDFField(cfg).to(dtype)
+    r = cfg.resolution
+    features = torch.randn(B, cfg.feature_dim, r, r, dtype=dtype, requires_grad=True)
+    return f, features, ConditionedField(f, features, camera(r, dtype=dtype), torch.full((B,), z_ref, dtype=dtype))
+
+
+def test_geometric_init_is_a_sphere_in_the_frustum():
+    f, _, field = conditioned()
+    z_ref, radius = 2.5, CFG.init_radius
+    centre = torch.tensor([0.0, 0.0, z_ref])
+    dirs = torch.nn.functional.normalize(torch.randn(B, 256, 3), dim=-1)
+    with torch.no_grad():
+        d, albedo = field(centre.expand(B, 1, 3))
+        assert d.shape == (B, 1) and albedo.shape == (B, 1, 3)
+        assert (d + radius).abs().max() < 0.05, d
+        for r in (0.1, 0.3, 0.5):
+            d, albedo = field(centre + dirs * r * DEPTH_HALF_RANGE_M)
+            assert (d - (r - radius)).abs().max() < 0.05, (r, d)
+        assert ((albedo > 0.4) & (albedo < 0.6)).all()                    # mid-grey at init
+    uv = project(centre + dirs * radius * DEPTH_HALF_RANGE_M, camera(CFG.resolution))
+    assert ((uv >= 0) & (uv <= CFG.resolution - 1)).all()                # the initial surface is in view
+
+
+def test_sdf_gradient_matches_finite_differences():
+    f, features, field = conditioned(dtype=torch.float64)
+    with torch.no_grad():                      # leave the init so the feature path contributes to the gradient
+        for p in f.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    torch.manual_seed(2)
+    points = torch.tensor([0.0, 0.0, 2.5], dtype=torch.float64) + 0.4 * torch.randn(B, 16, 3, dtype=torch.float64)
+    d, albedo, grad = field.sdf_and_gradient(points)
+    assert grad.shape == (B, 16, 3)
+    step = 1e-6
+    fd = torch.zeros_like(points)
+    with torch.no_grad():
+        for k in range(3):
+            offset = torch.zeros(3, dtype=torch.float64)
+            offset[k] = step
+            fd[..., k] = (field(points + offset)[0] - field(points - offset)[0]) / (2 * step)
+    torch.testing.assert_close(grad.detach(), fd, rtol=1e-4, atol=1e-4 * fd.abs().max().item())
+    # The same gradient under no_grad (e.g. mesh vertex normals), detached.
+    with torch.no_grad():
+        d2, _, grad2 = field.sdf_and_gradient(points)
+    assert not grad2.requires_grad and not d2.requires_grad
+    torch.testing.assert_close(grad2, grad.detach())
+
+
+def test_field_gradient_flow():
+    f, features, field = conditioned()
+    torch.manual_seed(3)
+    points = torch.tensor([0.0, 0.0, 2.5]) + 0.3 * torch.randn(B, 64, 3)
+    d, albedo, grad = field.sdf_and_gradient(points)
+    eikonal = (grad.norm(dim=-1) - 1.0).square().mean()
+    loss = d.square().mean() + (albedo * torch.rand_like(albedo)).sum() + eikonal
+    loss.backward()
+    assert all_grads_nonzero(f) == []          # zero-initialised input columns get gradients too
+    # At init d and albedo ignore the image feature (its input columns are zero, as IDR's encoding), so g gets
+    # no gradient from f yet; one optimiser step makes those columns non-zero and the feature path opens.
+    assert features.grad.abs().max() == 0
+    torch.optim.SGD(f.parameters(), lr=1e-2).step()
+    f.zero_grad()
+    features.grad = None
+    d, albedo, grad = field.sdf_and_gradient(points)
+    (d.square().mean() + albedo.sum() + (grad.norm(dim=-1) - 1.0).square().mean()).backward()
+    assert features.grad.abs().max() > 0
+    assert all_grads_nonzero(f) == []
+
+
+# --- s ------------------------------------------------------------------------------------------------------------
+
+def test_shading_shapes_broadcast_and_gradient():
+    torch.manual_seed(0)
+    s = ShadingNet(CFG)
+    light = torch.randn(B, CFG.light_dim, requires_grad=True)
+    t_emb = torch.randn(B, CFG.time_dim, requires_grad=True)
+    normals_img = torch.nn.functional.normalize(torch.randn(B, 8, 6, 3), dim=-1)
+    normals_pts = torch.nn.functional.normalize(torch.randn(B, 10, 3), dim=-1)
+    img, pts = s(normals_img, light, t_emb), s(normals_pts, light, t_emb)
+    assert img.shape == (B, 8, 6, 3) and pts.shape == (B, 10, 3)
+    assert (img >= 0).all() and (pts >= 0).all()
+    # Batch element b uses its own light and timestep: same as running it alone.
+    torch.testing.assert_close(img[1:], s(normals_img[1:], light[1:], t_emb[1:]))
+    (img * torch.rand_like(img)).sum().backward()
+    assert all_grads_nonzero(s) == []
+    assert light.grad.abs().sum() > 0 and t_emb.grad.abs().sum() > 0
+
+
+# --- sizes ----------------------------------------------------------------------------------------------------------
+
+def test_parameter_counts():
+    for name, cfg in (("tiny", CFG), ("paper", paper().network)):
+        nets = {"g": FeatureNet(cfg), "h": GeneratorNet(cfg), "f": SDFField(cfg), "s": ShadingNet(cfg)}
+        counts = {key: count_parameters(net) for key, net in nets.items()}
+        print(f"\n{name} parameter counts: " + ", ".join(f"{k} {v:,}" for k, v in counts.items())
+              + f", total {sum(counts.values()):,}")
+        assert all(v > 0 for v in counts.values())
+        if name == "paper":
+            assert counts["g"] > counts["h"] > counts["f"] > counts["s"]
