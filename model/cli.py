@@ -46,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (default: config)")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda when available)")
+    p.add_argument("--skip-corrupt", action="store_true",
+                   help="skip and count corrupt examples instead of stopping at the first one")
     p.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     try:
@@ -57,11 +59,11 @@ def main(argv: list[str] | None = None) -> int:
             from .train import train
             cfg = load_config(args.config)
             result = train(cfg, args.shards, args.out, resume=args.resume, max_steps=args.max_steps,
-                           progress=not args.no_progress, device=args.device)
+                           progress=not args.no_progress, device=args.device, skip_corrupt=args.skip_corrupt)
             last = result["history"][-1] if result["history"] else {}
             print(json.dumps({"step": result["step"], "checkpoint": result["checkpoint"],
                               "last": {k: round(v, 5) for k, v in last.items() if isinstance(v, float)}}, indent=1))
-    except (ExrError, ValueError) as error:
+    except (ExrError, ValueError, FileNotFoundError) as error:
         print(f"model: {error}", file=sys.stderr)
         return 2
     except RuntimeError as error:

@@ -65,7 +65,7 @@ def load_checkpoint(path: Path) -> dict:
 
 
 def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: int | None = None,
-          progress: bool = True, device: str | None = None) -> dict:
+          progress: bool = True, device: str | None = None, skip_corrupt: bool = False) -> dict:
     dist = distributed.setup(device)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -94,6 +94,9 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
     total_steps = max_steps if max_steps is not None else cfg.train.max_steps
     epoch_steps = cfg.train.checkpoint_every
     log_path = out / "metrics.jsonl"
+    if dist.is_main:
+        (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1, sort_keys=True) + "\n")
+    board = _tensorboard(out) if dist.is_main else None
     history = []
     bar = tqdm(total=total_steps, initial=step, unit="step", disable=not (progress and dist.is_main))
     start = time.perf_counter()
@@ -101,7 +104,8 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
         while step < total_steps:
             epoch = step // epoch_steps
             loader = make_loader(shard_paths, cfg, rank=dist.rank, world_size=dist.world_size, epoch=epoch,
-                                 resample=True)  # an endless stream per epoch: steps, not passes, count
+                                 resample=True,  # an endless stream per epoch: steps, not passes, count
+                                 skip_corrupt=skip_corrupt)
             batches = iter(loader)
             for _ in range(step - epoch * epoch_steps):  # resume inside an epoch: skip what was done
                 next(batches)
@@ -130,15 +134,30 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
                 if dist.is_main and (step % cfg.train.log_every == 0 or step == total_steps):
                     with open(log_path, "a") as f:
                         f.write(json.dumps(record) + "\n")
+                    if board is not None:
+                        for name, value in record.items():
+                            if name != "step":
+                                board.add_scalar(f"train/{name}", value, step)
                 bar.update(1)
                 bar.set_postfix(loss=f"{record['loss']:.4f}")
                 if dist.is_main and (step % cfg.train.checkpoint_every == 0 or step == total_steps):
                     save_checkpoint(checkpoint, model, ema, optimizer, step, cfg)
     finally:
         bar.close()
+        if board is not None:
+            board.close()
         distributed.teardown()
     return {"step": step, "history": history, "checkpoint": str(checkpoint), "rank": dist.rank,
             "param_sha256": parameter_digest(model)}
+
+
+def _tensorboard(out: Path):
+    """A TensorBoard writer when tensorboard is installed (it is optional), else None."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(out / "tensorboard"))
 
 
 def parameter_digest(model: torch.nn.Module) -> str:

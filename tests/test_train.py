@@ -132,3 +132,16 @@ def test_tiny_config_drives_every_loss_term_down(shards, tmp_path):
         elif not last < 0.9 * first:
             stuck.append(f"{term}: {first:.4f} -> {last:.4f}")
     assert not stuck, "terms that did not go down by 10% over 400 steps: " + "; ".join(stuck)
+
+
+def test_cli_train_reports_and_bad_shards_exit_2(shards, tmp_path, capsys):
+    from model import cli
+
+    assert cli.main(["train", "--shards", str(shards), "--config", str(_config(tmp_path)), "--out",
+                     str(tmp_path / "cli"), "--max-steps", "1", "--no-progress"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["step"] == 1 and set(TERMS) <= set(report["last"])
+    assert (tmp_path / "cli" / "config.json").is_file()
+    assert cli.main(["train", "--shards", str(tmp_path / "nowhere"), "--config", "tiny", "--out",
+                     str(tmp_path / "x"), "--no-progress"]) == 2
+    assert "nowhere" in capsys.readouterr().err
