@@ -2,6 +2,7 @@
 
     model inspect EXAMPLE.exr
     model train --shards out/ds --config tiny --out runs/tiny [--resume] [--max-steps N]
+    model sample --checkpoint runs/tiny/checkpoint.pt --image person.png --num-samples 4 --out samples/
     torchrun --nproc_per_node 2 -m model.cli train --shards out/ds --config tiny --out runs/ddp
 """
 from __future__ import annotations
@@ -49,9 +50,67 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skip-corrupt", action="store_true",
                    help="skip and count corrupt examples instead of stopping at the first one")
     p.add_argument("--no-progress", action="store_true")
+    p = commands.add_parser("sample", help="sample several 3D humans for one image")
+    p.add_argument("--checkpoint", type=Path, required=True)
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--image", type=Path, help="RGBA PNG (alpha = person) or RGB image with --mask")
+    source.add_argument("--key", help="an example key from --shards (uses its true camera)")
+    p.add_argument("--mask", type=Path, default=None, help="mask image for an RGB --image (white = person)")
+    p.add_argument("--shards", default=None, help="dataset for --key")
+    p.add_argument("--num-samples", type=int, default=4)
+    p.add_argument("--steps", type=int, default=100, help="DDIM steps")
+    p.add_argument("--render-every", default="final",
+                   help="'final' (generate everywhere, reconstruct at the end: the paper's default) or K (render every K steps)")
+    p.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance weight w (1 = none; docs/model.md)")
+    p.add_argument("--eta", type=float, default=0.0, help="DDIM eta (0 = deterministic given the seed)")
+    p.add_argument("--seed", type=int, default=0, help="sample i uses seed + i")
+    p.add_argument("--mesh-resolution", type=int, default=128, help="marching-cubes grid (256 or 512 for final meshes)")
+    p.add_argument("--out", type=Path, required=True)
+
+    p = commands.add_parser("eval", help="the paper's metrics on test shards, best-of-N and mean ± std")
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--shards", required=True)
+    p.add_argument("--num-samples", type=int, default=5)
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--max-examples", type=int, default=None)
+    p.add_argument("--mesh-resolution", type=int, default=128)
+    p.add_argument("--strategies", action="store_true",
+                   help="also time render every 1, 10, 25 steps and final only (the paper's Table 1)")
+    p.add_argument("--out", type=Path, required=True, help="metrics.json, metrics.md and per-example samples")
+
     args = parser.parse_args(argv)
     try:
-        if args.command == "inspect":
+        if args.command == "eval":
+            from .evaluate import evaluate, markdown_table, write_report
+            from .sample import load_model
+            model, cfg = load_model(args.checkpoint)
+            report = evaluate(model, cfg, args.shards, num_samples=args.num_samples, steps=args.steps,
+                              max_examples=args.max_examples, mesh_resolution=args.mesh_resolution, out=args.out)
+            if args.strategies:
+                report["strategies"] = {}
+                for every in (1, 10, 25, 0):
+                    timed = evaluate(model, cfg, args.shards, num_samples=1, steps=args.steps, max_examples=1,
+                                     render_every=every, mesh_resolution=args.mesh_resolution)
+                    report["strategies"]["final only" if every == 0 else f"render every {every}"] = timed["summary"]
+            write_report(report, args.out)
+            print(markdown_table(report))
+        elif args.command == "sample":
+            from .sample import from_photo, from_shard_example, load_model, sample, write_outputs
+            model, cfg = load_model(args.checkpoint)
+            resolution = cfg.network.resolution
+            if args.key is not None:
+                if args.shards is None:
+                    raise ValueError("--key needs --shards")
+                cond = from_shard_example(args.shards, args.key, resolution)
+            else:
+                cond = from_photo(args.image, args.mask, resolution)
+            render_every = 0 if args.render_every == "final" else int(args.render_every)
+            result = sample(model, cfg, cond, num_samples=args.num_samples, steps=args.steps, eta=args.eta,
+                            render_every=render_every, guidance=args.guidance, seed=args.seed,
+                            mesh_resolution=args.mesh_resolution)
+            summary = write_outputs(model, cond, result, args.out)
+            print(json.dumps({k: summary[k] for k in ("key", "samples", "seconds", "meshes")}, indent=1))
+        elif args.command == "inspect":
             for path in args.exr:
                 print(inspect(path))
         elif args.command == "train":

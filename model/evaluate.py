@@ -1,0 +1,142 @@
+"""`model eval`: the paper's metrics on a test set, as best-of-N and mean ± std over N samples.
+
+Ground truth comes from the test shards themselves: the rendered observation set (image
+metrics) and the example's 3D point samples (3D metrics): surface points and normals for
+Chamfer and normal consistency, and the labelled near-surface/uniform points for a volumetric
+IoU (inside = generalised winding number of the predicted mesh > 0.5, so open meshes work; the
+points are concentrated near the surface, which makes this IoU stricter than a uniform-volume
+one). Meshes are aligned to the ground truth by rigid ICP without scale first. docs/model.md
+states every definition (model/metrics.py pins each one).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import igl
+import numpy as np
+import torch
+
+from dataprep.shards import read_shard
+
+from . import metrics
+from .data import expand_shards
+from .normalise import ALBEDO, NORMALS
+from .sample import conditioning_from_example, sample, write_outputs
+
+IMAGE_METRICS = {  # name -> higher is better
+    "albedo_front_psnr": True, "albedo_front_ssim": True, "albedo_back_psnr": True, "albedo_back_ssim": True,
+    "normal_front_angle": False, "normal_back_angle": False, "shaded_front_psnr": True, "shaded_front_ssim": True,
+}
+MESH_METRICS = {"chamfer_e3": False, "normal_consistency": True, "iou": True}
+
+
+def _image_metrics(x0_pred, cond, shaded) -> dict:
+    mask = cond.mask[0, 0].numpy() > 0
+    pred = x0_pred.permute(1, 2, 0).numpy()
+    true = cond.x0[0].permute(1, 2, 0).numpy()
+    out = {}
+    for side, s in (("front", ALBEDO[0]), ("back", ALBEDO[1])):
+        a, b = (pred[..., s] + 1) / 2, (true[..., s] + 1) / 2
+        out[f"albedo_{side}_psnr"] = metrics.psnr(a, b, mask, data_range=1.0)
+        out[f"albedo_{side}_ssim"] = metrics.ssim(a, b, data_range=1.0, mask=mask)
+    for side, s in (("front", NORMALS[0]), ("back", NORMALS[1])):
+        out[f"normal_{side}_angle"] = metrics.angular_error_deg(pred[..., s], true[..., s], mask)
+    image01 = (cond.image[0].permute(1, 2, 0).numpy() + 1) / 2
+    out["shaded_front_psnr"] = metrics.psnr(shaded, image01, mask, data_range=1.0)
+    out["shaded_front_ssim"] = metrics.ssim(shaded, image01, data_range=1.0, mask=mask)
+    return out
+
+
+def _mesh_metrics(mesh, points, seed: int) -> dict:
+    if mesh is None:
+        return {name: None for name in MESH_METRICS}
+    surface, normals = points["surface_xyz"].astype(np.float64), points["surface_normal"].astype(np.float64)
+    pred_points, pred_normals = metrics.sample_surface(mesh, len(surface), seed)
+    rotation, translation, _ = metrics.rigid_icp(pred_points, surface)
+    aligned = metrics.apply_rigid(pred_points, rotation, translation)
+    aligned_normals = pred_normals @ rotation.T
+    near, inside = points["near_xyz"].astype(np.float64), points["near_inside"] > 0
+    vertices = metrics.apply_rigid(np.asarray(mesh.vertices, np.float64), rotation, translation)
+    predicted_inside = igl.fast_winding_number(vertices, np.asarray(mesh.faces, np.int64), near) > 0.5
+    union = np.logical_or(predicted_inside, inside).sum()
+    return {"chamfer_e3": metrics.chamfer_e3(aligned, surface),
+            "normal_consistency": metrics.normal_consistency(aligned, aligned_normals, surface, normals),
+            "iou": float(np.logical_and(predicted_inside, inside).sum() / union) if union else None}
+
+
+def evaluate(model, cfg, shards, *, num_samples: int, steps: int, max_examples: int | None = None,
+             render_every: int = 0, mesh_resolution: int = 128, seed: int = 0, out: Path | None = None) -> dict:
+    per_example = {}
+    lpips_reason = metrics.lpips_or_none(np.zeros((16, 16, 3)), np.zeros((16, 16, 3)))[1]
+    for path in expand_shards(shards):
+        for example in read_shard(path):
+            if max_examples is not None and len(per_example) >= max_examples:
+                break
+            cond = conditioning_from_example(example, cfg.network.resolution, f"{path}:")
+            result = sample(model, cfg, cond, num_samples=num_samples, steps=steps, render_every=render_every,
+                            seed=seed, mesh_resolution=mesh_resolution)
+            shaded = _shaded(model, cond, result["x0"])
+            samples = []
+            for i in range(num_samples):
+                row = _image_metrics(result["x0"][i], cond, shaded[i])
+                row.update(_mesh_metrics(result["meshes"][i], example.points, seed + i))
+                samples.append(row)
+            per_example[example.key] = {"samples": samples, "seconds_per_sample": result["seconds"]["per_sample"]}
+            if out is not None:
+                write_outputs(model, cond, result, Path(out) / "samples" / example.key)
+    return {"num_samples": num_samples, "steps": steps, "render_every": render_every, "examples": per_example,
+            "summary": _summary(per_example), "lpips": f"not computed: {lpips_reason}" if lpips_reason else "computed"}
+
+
+def _shaded(model, cond, x0) -> np.ndarray:
+    with torch.no_grad():
+        t1 = torch.ones(x0.shape[0], dtype=torch.long)
+        _, light, t_emb = model.features(x0, cond.image.expand(x0.shape[0], -1, -1, -1), t1)
+        cl = x0.permute(0, 2, 3, 1)
+        albedo = (cl[..., ALBEDO[0]] + 1) / 2
+        normals = torch.nn.functional.normalize(cl[..., NORMALS[0]], dim=-1)
+        return model.shade(albedo, normals, light, t_emb).numpy()
+
+
+def _summary(per_example: dict) -> dict:
+    """Per metric: best-of-N per example averaged over examples, and mean ± std over all samples."""
+    out = {}
+    for name, higher in {**IMAGE_METRICS, **MESH_METRICS}.items():
+        best, values = [], []
+        for entry in per_example.values():
+            vals = [s[name] for s in entry["samples"] if s[name] is not None and np.isfinite(s[name])]
+            if vals:
+                best.append(metrics.summarise(vals, higher)["best"])
+                values += vals
+        out[name] = None if not values else {"best_of_n": float(np.mean(best)), "mean": float(np.mean(values)),
+                                             "std": float(np.std(values)), "higher_is_better": higher}
+    seconds = [e["seconds_per_sample"] for e in per_example.values()]
+    out["seconds_per_sample"] = float(np.mean(seconds)) if seconds else None
+    return out
+
+
+def markdown_table(report: dict) -> str:
+    """A table laid out like the paper's Tables 1-2: 3D, albedo F/B, normals F/B, shaded F."""
+    s = report["summary"]
+    columns = [("Ch. ×10⁻³ ↓", "chamfer_e3"), ("NC ↑", "normal_consistency"), ("IoU ↑", "iou"),
+               ("Alb. F PSNR ↑", "albedo_front_psnr"), ("Alb. F SSIM ↑", "albedo_front_ssim"),
+               ("Alb. B PSNR ↑", "albedo_back_psnr"), ("Alb. B SSIM ↑", "albedo_back_ssim"),
+               ("Nor. F Ang. ↓", "normal_front_angle"), ("Nor. B Ang. ↓", "normal_back_angle"),
+               ("Sha. F PSNR ↑", "shaded_front_psnr"), ("Sha. F SSIM ↑", "shaded_front_ssim")]
+    header = "| | s / sample | " + " | ".join(c for c, _ in columns) + " |"
+    rule = "|" + "---|" * (len(columns) + 2)
+    fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+    best = f"| best of N = {report['num_samples']} | {fmt(s['seconds_per_sample'])} | " + " | ".join(
+        fmt(s[k]["best_of_n"]) if s[k] else "n/a" for _, k in columns) + " |"
+    mean = "| mean ± std | | " + " | ".join(
+        f"{s[k]['mean']:.3f} ± {s[k]['std']:.3f}" if s[k] else "n/a" for _, k in columns) + " |"
+    note = f"\nLPIPS: {report['lpips']}. {len(report['examples'])} examples, {report['steps']} DDIM steps."
+    return "\n".join([header, rule, best, mean]) + "\n" + note + "\n"
+
+
+def write_report(report: dict, out: Path) -> None:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(report, indent=1, default=float))
+    (out / "metrics.md").write_text(markdown_table(report))

@@ -1,0 +1,108 @@
+"""`model sample`: outputs for an RGBA photo and a shard example, every strategy, and clear
+errors for bad inputs. Uses a tiny checkpoint trained for two steps on the synthetic person."""
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from dataprep.execute import run_job
+from dataprep.jobs import parse_job
+from dataprep.synth import write_synth_inputs
+from model import cli
+from model.config import tiny
+from model.train import train
+
+JOB = {"image": {"resolution": 64}, "camera": {"views_per_scan": 2}, "render": {"spp": 4},
+       "points": {"surface": 512, "near_per_sigma": 256, "uniform": 64}}
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sample")
+    scans, hdris = write_synth_inputs(root / "inputs")
+    assert run_job(parse_job(JOB), scans, hdris, root / "shards", workers=0, progress=False).ok
+    result = train(tiny(), root / "shards", root / "run", max_steps=2, progress=False)
+    return root, result["checkpoint"]
+
+
+def _rgba_photo(path, size=(90, 120)):
+    """A person-like blob on a transparent background (alpha = mask)."""
+    rgba = np.zeros((size[1], size[0], 4), np.uint8)
+    rgba[20:110, 35:55] = (200, 80, 60, 255)
+    rgba[10:25, 38:52] = (220, 170, 140, 255)
+    Image.fromarray(rgba).save(path)
+    return path
+
+
+def _sample(args, capsys):
+    code = cli.main(["sample", *map(str, args)])
+    captured = capsys.readouterr()
+    return code, captured
+
+
+def test_rgba_photo_gives_meshes_observations_heatmaps_and_summary(trained, tmp_path, capsys):
+    root, checkpoint = trained
+    out = tmp_path / "photo"
+    code, captured = _sample(["--checkpoint", checkpoint, "--image", _rgba_photo(tmp_path / "p.png"),
+                              "--num-samples", "2", "--steps", "3", "--mesh-resolution", "32", "--out", out], capsys)
+    assert code == 0, captured.err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["samples"] == 2 and summary["seeds"] == [0, 1] and len(summary["steps"]) == 3
+    names = {p.name for p in out.iterdir()}
+    for i in range(2):
+        assert {f"sample_{i:02d}.exr", f"sample_{i:02d}.png", f"sample_{i:02d}_shaded.png"} <= names
+        if summary["meshes"][i] == "ok":
+            assert {f"sample_{i:02d}.ply", f"sample_{i:02d}.glb", f"sample_{i:02d}.obj"} <= names
+        else:
+            assert "zero crossing" in summary["meshes"][i]  # a reason, never a silent gap
+    assert {f"variance_{m}_{s}.png" for m in ("albedo", "normal", "depth") for s in ("front", "back")} <= names
+
+
+@pytest.mark.parametrize("render_every", ["final", "1", "2"])
+def test_every_strategy_runs_on_a_shard_example(trained, tmp_path, capsys, render_every):
+    root, checkpoint = trained
+    out = tmp_path / render_every
+    code, captured = _sample(["--checkpoint", checkpoint, "--shards", root / "shards", "--key", "synth_person_v000",
+                              "--num-samples", "1", "--steps", "3", "--render-every", render_every,
+                              "--mesh-resolution", "32", "--out", out], capsys)
+    assert code == 0, captured.err
+    steps = json.loads((out / "summary.json").read_text())["steps"]
+    expected = {"final": [False] * 3, "1": [True] * 3, "2": [True, False, True]}[render_every]
+    assert [s["render"] for s in steps] == expected
+
+
+def test_bad_inputs_are_clear_errors(trained, tmp_path, capsys):
+    root, checkpoint = trained
+    rgb = tmp_path / "rgb.png"
+    Image.fromarray(np.full((40, 40, 3), 128, np.uint8)).save(rgb)
+    code, captured = _sample(["--checkpoint", checkpoint, "--image", rgb, "--out", tmp_path / "a"], capsys)
+    assert code == 2 and "no mask" in captured.err and "rgb.png" in captured.err
+    empty = tmp_path / "empty.png"
+    Image.fromarray(np.zeros((40, 40, 4), np.uint8)).save(empty)
+    code, captured = _sample(["--checkpoint", checkpoint, "--image", empty, "--out", tmp_path / "b"], capsys)
+    assert code == 2 and "no person" in captured.err
+    bogus = tmp_path / "bogus.pt"
+    bogus.write_bytes(b"not a checkpoint")
+    code, captured = _sample(["--checkpoint", bogus, "--image", _rgba_photo(tmp_path / "p.png"), "--out",
+                              tmp_path / "c"], capsys)
+    assert code == 2 and "bogus.pt" in captured.err
+    code, captured = _sample(["--checkpoint", tmp_path / "missing.pt", "--image", rgb, "--out", tmp_path / "d"], capsys)
+    assert code == 2 and "missing.pt" in captured.err
+
+
+def test_eval_writes_json_and_a_paper_style_table(trained, tmp_path, capsys):
+    root, checkpoint = trained
+    out = tmp_path / "eval"
+    code = cli.main(["eval", "--checkpoint", str(checkpoint), "--shards", str(root / "shards"), "--num-samples", "2",
+                     "--steps", "2", "--max-examples", "1", "--mesh-resolution", "32", "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    report = json.loads((out / "metrics.json").read_text())
+    summary = report["summary"]
+    for name in ("albedo_front_psnr", "albedo_back_ssim", "normal_front_angle", "shaded_front_psnr"):
+        entry = summary[name]
+        best, mean = entry["best_of_n"], entry["mean"]
+        assert (best >= mean) if entry["higher_is_better"] else (best <= mean), name  # best of N is never worse
+    assert report["lpips"].startswith("not computed")  # never a faked number
+    table = (out / "metrics.md").read_text()
+    assert "best of N = 2" in table and "mean ± std" in table and "Alb. B PSNR" in table
