@@ -9,7 +9,6 @@ object under the normalised map then has an average radiance of about 1. A per-v
 """
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -106,11 +105,3 @@ def load_environment(path: Path) -> Environment:
     if not mean > 0:
         raise ScanError(path, "HDRI is black (mean luminance 0)")
     return Environment(hdri_id(path), path, radiance, mean)
-
-
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
