@@ -131,6 +131,14 @@ def _demo(args) -> int:
         first, last = trained["history"][0], trained["history"][-1]
         result["training"] = {"steps": trained["step"], "checkpoint": trained["checkpoint"],
                               "loss_first": round(first["loss"], 4), "loss_last": round(last["loss"], 4)}
+        # ... and sample from it: 3 plausible humans for the first example's image.
+        from model.sample import from_shard_example, load_model, sample, write_outputs
+        model, cfg = load_model(trained["checkpoint"])
+        cond = from_shard_example(dataset, preview[0], cfg.network.resolution)
+        drawn = sample(model, cfg, cond, num_samples=3, steps=20, mesh_resolution=96)
+        written = write_outputs(model, cond, drawn, args.out / "samples")
+        result["sampling"] = {"key": cond.key, "out": str(args.out / "samples"), "meshes": written["meshes"],
+                              "seconds_per_sample": round(drawn["seconds"]["per_sample"], 2)}
     result["seconds"] = round(time.perf_counter() - start, 1)
     print(json.dumps(result, indent=1))
     return 0 if summary.ok and report.ok else 1
@@ -153,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     p = commands.add_parser("demo", help="synth -> render -> verify -> preview -> train on the bundled synthetic data")
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     p.add_argument("--job", type=Path, default=DEMO_JOB, help="TOML job spec (default: render_jobs/train_tiny.toml)")
-    p.add_argument("--train-steps", type=int, default=50, help="steps of `model train --config tiny`; 0 skips training")
+    p.add_argument("--train-steps", type=int, default=50, help="steps of `model train --config tiny` (then 3 samples of one example); 0 skips both")
 
     p = commands.add_parser("render", help="render a dataset of WebDataset EXR shards from a job spec")
     p.add_argument("--scans", type=Path, required=True, help="folder of scans (one subfolder or mesh each)")
