@@ -151,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     p = commands.add_parser("synth", help="write the procedural synthetic person and HDRI")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ambiguous", action="store_true",
+                   help="four people identical from the front, with plain/backpack x blue/red backs")
 
     p = commands.add_parser("view", help="render views of one scan under one HDRI into a folder")
     p.add_argument("--scan", type=Path, required=True, help="scan folder or mesh file")
@@ -194,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "synth":
             from .synth import write_synth_inputs
-            scans, hdris = write_synth_inputs(args.out, seed=args.seed)
+            scans, hdris = write_synth_inputs(args.out, seed=args.seed, ambiguous=args.ambiguous)
             print(f"wrote {scans} and {hdris}")
         elif args.command == "view":
             timings = render_scan_file(args.scan, args.hdri, args.out, _yaws(args.views), _settings(args))

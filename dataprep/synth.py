@@ -120,7 +120,13 @@ _PART_CELLS = {  # name -> atlas cell, and the colour it is painted with
     "upper_arm_r": _cell(2, 0), "forearm_r": _cell(3, 0), "hand_r": _cell(4, 0),
     "arm_l": _cell(5, 0), "hand_l": _cell(6, 0),
     "leg_r": _cell(0, 1), "leg_l": _cell(1, 1), "foot_r": _cell(2, 1), "foot_l": _cell(3, 1),
+    "backpack": _cell(4, 1),
 }
+# Ambiguous back modes (issue 6): a backpack hidden behind the torso from the front (narrower and
+# shorter than the torso's silhouette), and the back colour. Front geometry and colours never change.
+BACKPACK_CENTRE = (0.0, 1.17, -0.125)   # metres; the torso's back surface is at z = -0.11
+BACKPACK_RADII = (0.11, 0.16, 0.07)     # x, y, z half-extents: inside the torso silhouette (0.17, 0.30)
+BACK_MODES_SRGB8 = {"blue": BACK_SRGB8, "red": FRONT_SRGB8}
 
 
 def _ellipsoid_profile(b, rows):
@@ -149,7 +155,7 @@ def _place(verts, centre, axis=(0.0, 1.0, 0.0)):
     return verts @ rot.T + np.asarray(centre, float)
 
 
-def _body_parts():
+def _body_parts(backpack: bool = False):
     """[(name, vertices, faces, uv, face_uv)] of the person, in the canonical frame."""
     parts = []
 
@@ -182,12 +188,15 @@ def _body_parts():
         capsule(f"leg_{side}", (x, 0.08, 0.0), (x, 0.92, 0.0), 0.07)
         # Feet point forwards (+Z); their bottom pole is exactly y = 0.
         add(f"foot_{side}", *_ellipsoid_profile(0.04, 16), 0.05, 0.12, (x, 0.04, 0.05))
+    if backpack:
+        rx, ry, rz = BACKPACK_RADII
+        add("backpack", *_ellipsoid_profile(ry, 24), rx, rz, BACKPACK_CENTRE)
     return parts
 
 
 # ----------------------------------------------------------------------------------- texture
 
-def _paint_atlas(seed):
+def _paint_atlas(seed, back_srgb8=BACK_SRGB8, backpack: bool = False):
     rng = np.random.default_rng(seed)
     skin = SKIN_PALETTE_SRGB8[rng.integers(len(SKIN_PALETTE_SRGB8))]
     img = np.empty((TEXTURE_SIZE, TEXTURE_SIZE, 3), np.uint8)
@@ -198,8 +207,12 @@ def _paint_atlas(seed):
         img[y0:y1, x0:x1] = colour
 
     fill(TORSO_FRONT_CELL, FRONT_SRGB8)
-    fill(TORSO_BACK_CELL, BACK_SRGB8)
+    fill(TORSO_BACK_CELL, back_srgb8)
     for name, cell in _PART_CELLS.items():
+        if name == "backpack":
+            if backpack:  # otherwise the cell stays unused (magenta), as in the plain person's atlas
+                fill(cell, back_srgb8)
+            continue
         fill(cell, SHOES_SRGB8 if name.startswith("foot") else skin)
     for name in ("leg_r", "leg_l"):   # denim-like texel noise: a texture, not just a colour
         x0, y0, x1, y1 = _PART_CELLS[name]
@@ -215,22 +228,23 @@ def _paint_atlas(seed):
 
 # ---------------------------------------------------------------------------------- writers
 
-def write_synth_person(folder: Path, *, seed: int = 0) -> Path:
+def write_synth_person(folder: Path, *, seed: int = 0, back_srgb8=BACK_SRGB8, backpack: bool = False) -> Path:
     """Write synth_person.obj/.mtl and albedo.png into folder; return the OBJ path.
 
-    Byte-identical for the same seed. The seed picks the skin tone and the trouser noise;
-    geometry, torso colours and the marker never change.
+    Byte-identical for the same arguments. The seed picks the skin tone and the trouser noise;
+    ``back_srgb8`` colours the torso's back (and the backpack), ``backpack`` adds a pack that the
+    torso hides from a front camera. The front never changes.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(_paint_atlas(seed)).save(folder / "albedo.png")
+    Image.fromarray(_paint_atlas(seed, tuple(back_srgb8), backpack)).save(folder / "albedo.png")
     (folder / "synth_person.mtl").write_text(
         "newmtl synth_person\nKa 0 0 0\nKd 1 1 1\nKs 0 0 0\nillum 1\nmap_Kd albedo.png\n")
 
     lines = ["# procedural person (dataprep.synth): metres, +Y up, facing +Z",
              "mtllib synth_person.mtl", "o synth_person", "usemtl synth_person"]
     v_off = t_off = 0
-    for name, v, f, uv, fuv in _body_parts():
+    for name, v, f, uv, fuv in _body_parts(backpack):
         lines.append(f"g {name}")
         lines += ["v %.6f %.6f %.6f" % tuple(p) for p in v]
         lines += ["vt %.6f %.6f" % tuple(p) for p in uv]
@@ -285,10 +299,26 @@ def write_synth_hdri(path: Path, *, width: int = 128, seed: int = 0) -> Path:
     return path
 
 
-def write_synth_inputs(root: Path, *, seed: int = 0) -> tuple[Path, Path]:
-    """root/scans/synth_person/... and root/hdri/synth_sky.exr; returns (scans_dir, hdri_dir)."""
+def write_synth_inputs(root: Path, *, seed: int = 0, ambiguous: bool = False) -> tuple[Path, Path]:
+    """root/scans/synth_person/... (or the four ambiguous people) and root/hdri/synth_sky.exr;
+    returns (scans_dir, hdri_dir)."""
     root = Path(root)
     scans, hdri = root / "scans", root / "hdri"
-    write_synth_person(scans / "synth_person", seed=seed)
+    if ambiguous:
+        write_ambiguous_scans(scans, seed=seed)
+    else:
+        write_synth_person(scans / "synth_person", seed=seed)
     write_synth_hdri(hdri / "synth_sky.exr", seed=seed)
     return scans, hdri
+
+
+def write_ambiguous_scans(root: Path, *, seed: int = 0) -> list[Path]:
+    """Four people whose front is identical and whose back comes in two geometry modes (plain,
+    backpack) and two colour modes (blue, red): root/back_<plain|pack>_<blue|red>/. A front image
+    carries no information about which mode the back is."""
+    paths = []
+    for shape in ("plain", "pack"):
+        for colour, srgb8 in BACK_MODES_SRGB8.items():
+            paths.append(write_synth_person(Path(root) / f"back_{shape}_{colour}", seed=seed, back_srgb8=srgb8,
+                                            backpack=shape == "pack"))
+    return paths
