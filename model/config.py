@@ -35,6 +35,7 @@ class DiffusionConfig:
     beta_start: float = 1e-4             # linear schedule
     beta_end: float = 2e-2               # linear schedule
     cond_dropout: float = 0.0            # probability of dropping I (classifier-free guidance; paper: 0.2)
+    deterministic: bool = False          # ablation (PHORHUM-like): no diffusion input, x_t = 0 and t = T always
 
 
 @dataclass(frozen=True)

@@ -84,6 +84,11 @@ def gather_pixels(image_cl, rows, cols):
     return image_cl[batch, rows, cols]
 
 
+def deterministic_input(like: torch.Tensor, diffusion: Diffusion) -> tuple[torch.Tensor, torch.Tensor]:
+    """x_t = 0 everywhere and t = T: what the deterministic ablation sees at training and test time."""
+    return torch.zeros_like(like), torch.full((like.shape[0],), diffusion.T, dtype=torch.long, device=like.device)
+
+
 def training_losses(model: DiffHuman, batch: dict, diffusion: Diffusion, cfg: Config,
                     generator: torch.Generator) -> dict[str, torch.Tensor]:
     """Every term of the loss table for one batch (unweighted), keyed as in TERMS."""
@@ -93,6 +98,10 @@ def training_losses(model: DiffHuman, batch: dict, diffusion: Diffusion, cfg: Co
     t = diffusion.sample_t(b, generator).to(device)
     noise = torch.randn(x0.shape, generator=generator).to(device)
     x_t = diffusion.q_sample(x0, t, mask, noise)
+    if cfg.diffusion.deterministic:
+        # The deterministic ablation of the same networks and losses: the observation set is never
+        # an input, so the model can only learn one answer per image (the paper's PHORHUM baseline).
+        x_t, t = deterministic_input(x0, diffusion)
     condition = image
     if cfg.diffusion.cond_dropout > 0:  # classifier-free guidance: sometimes no image at all
         drop = torch.rand(b, generator=generator).to(device) < cfg.diffusion.cond_dropout

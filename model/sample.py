@@ -99,6 +99,9 @@ def make_denoiser(model: DiffHuman, cond: Conditioning, samples: int, guidance: 
 
     @torch.no_grad()
     def denoise(x_t, t, render):
+        if model.cfg.diffusion.deterministic:
+            from .losses import deterministic_input
+            x_t, t = deterministic_input(x_t, Diffusion(model.cfg.diffusion))
         trace["last"] = (x_t, t)
         x0 = predict(x_t, t, render, image)
         if guidance != 1.0:
@@ -130,6 +133,8 @@ def sample(model: DiffHuman, cfg: Config, cond: Conditioning, *, num_samples: in
            mesh_resolution: int = 128) -> dict:
     """Draw ``num_samples`` observation sets and surfaces; sample i depends only on seed + i."""
     diffusion = Diffusion(cfg.diffusion)
+    if cfg.diffusion.deterministic:
+        steps = 1  # one prediction from (x_t = 0, t = T): every "sample" is the same answer
     seeds = [seed + i for i in range(num_samples)]
     x_T, generators = initial_noise((14, *cond.mask.shape[2:]), seeds)
     trace, timings = {}, []

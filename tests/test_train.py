@@ -145,3 +145,25 @@ def test_cli_train_reports_and_bad_shards_exit_2(shards, tmp_path, capsys):
     assert cli.main(["train", "--shards", str(tmp_path / "nowhere"), "--config", "tiny", "--out",
                      str(tmp_path / "x"), "--no-progress"]) == 2
     assert "nowhere" in capsys.readouterr().err
+
+
+def test_deterministic_ablation_ignores_the_noisy_observations(shards, tmp_path):
+    """With diffusion.deterministic the networks never see x_t: the losses do not depend on the
+    noise draw, only on the image (the paper's PHORHUM-like baseline)."""
+    from model.config import load_config
+    from model.data import expand_shards, make_loader
+    from model.diffhuman import DiffHuman
+    from model.diffusion import Diffusion
+    from model.losses import training_losses
+
+    path = tmp_path / "det.toml"
+    path.write_text('preset = "tiny"\n[diffusion]\ndeterministic = true\n')
+    cfg = load_config(str(path))
+    batch = next(iter(make_loader(expand_shards(shards), cfg, resample=True)))
+    torch.manual_seed(0)
+    model = DiffHuman(cfg)
+    draws = [training_losses(model, batch, Diffusion(cfg.diffusion), cfg, torch.Generator().manual_seed(s))
+             for s in (1, 1)]
+    assert draws[0]["vlb_generate"] == draws[1]["vlb_generate"]
+    other = training_losses(model, batch, Diffusion(cfg.diffusion), cfg, torch.Generator().manual_seed(2))
+    assert other["vlb_generate"] == draws[0]["vlb_generate"]  # generate sees no noise at all
