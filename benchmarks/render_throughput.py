@@ -17,7 +17,7 @@ import tempfile
 from pathlib import Path
 
 from dataprep.execute import run_job
-from dataprep.jobs import JobSpec, load_job
+from dataprep.jobs import load_job
 from dataprep.synth import write_synth_hdri, write_synth_person
 
 

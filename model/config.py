@@ -149,6 +149,11 @@ def _override(cls, base, values: dict, where: str):
     return dataclasses.replace(base, **changes)
 
 
+def config_from_dict(data: dict, where: str = "<config>") -> Config:
+    """A full Config from a nested dict (e.g. the one a checkpoint stores), checked like a TOML file."""
+    return _override(Config, Config(), data, where)
+
+
 def load_config(name_or_path: str) -> Config:
     """A preset name, or a TOML file with an optional ``preset`` key plus overrides."""
     if name_or_path in PRESETS:

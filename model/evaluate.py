@@ -15,14 +15,13 @@ from pathlib import Path
 
 import igl
 import numpy as np
-import torch
 
 from dataprep.shards import read_shard
 
 from . import metrics
 from .data import expand_shards
 from .normalise import ALBEDO, NORMALS
-from .sample import conditioning_from_example, sample, write_outputs
+from .sample import conditioning_from_example, sample, shaded_images, write_outputs
 
 IMAGE_METRICS = {  # name -> higher is better
     "albedo_front_psnr": True, "albedo_front_ssim": True, "albedo_back_psnr": True, "albedo_back_ssim": True,
@@ -76,7 +75,7 @@ def evaluate(model, cfg, shards, *, num_samples: int, steps: int, max_examples: 
             cond = conditioning_from_example(example, cfg.network.resolution, f"{path}:")
             result = sample(model, cfg, cond, num_samples=num_samples, steps=steps, render_every=render_every,
                             seed=seed, mesh_resolution=mesh_resolution)
-            shaded = _shaded(model, cond, result["x0"])
+            shaded = shaded_images(model, cond, result["x0"])
             samples = []
             for i in range(num_samples):
                 row = _image_metrics(result["x0"][i], cond, shaded[i])
@@ -87,16 +86,6 @@ def evaluate(model, cfg, shards, *, num_samples: int, steps: int, max_examples: 
                 write_outputs(model, cond, result, Path(out) / "samples" / example.key)
     return {"num_samples": num_samples, "steps": steps, "render_every": render_every, "examples": per_example,
             "summary": _summary(per_example), "lpips": f"not computed: {lpips_reason}" if lpips_reason else "computed"}
-
-
-def _shaded(model, cond, x0) -> np.ndarray:
-    with torch.no_grad():
-        t1 = torch.ones(x0.shape[0], dtype=torch.long)
-        _, light, t_emb = model.features(x0, cond.image.expand(x0.shape[0], -1, -1, -1), t1)
-        cl = x0.permute(0, 2, 3, 1)
-        albedo = (cl[..., ALBEDO[0]] + 1) / 2
-        normals = torch.nn.functional.normalize(cl[..., NORMALS[0]], dim=-1)
-        return model.shade(albedo, normals, light, t_emb).numpy()
 
 
 def _summary(per_example: dict) -> dict:

@@ -44,13 +44,13 @@ class Conditioning:
 
 
 def load_model(checkpoint: Path, device="cpu", use_ema: bool = True) -> tuple[DiffHuman, Config]:
-    from .config import _override, Config as _Config
+    from .config import config_from_dict
     path = Path(checkpoint)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint")
     try:
         state = load_checkpoint(path)
-        cfg = _override(_Config, _Config(), json.loads(state["config"]), str(path))
+        cfg = config_from_dict(json.loads(state["config"]), str(path))
     except Exception as error:  # noqa: BLE001 - torch.load raises pickle, EOF and runtime errors alike
         reason = str(error).strip().splitlines()[0][:160] if str(error).strip() else type(error).__name__
         raise ValueError(f"{path}: not a model checkpoint of this toolkit ({reason})") from error
@@ -186,21 +186,25 @@ def heatmap(variance: np.ndarray, mask: np.ndarray) -> Image.Image:
     return Image.fromarray((rgb * 255).astype(np.uint8))
 
 
+def shaded_images(model: DiffHuman, cond: Conditioning, x0: torch.Tensor) -> np.ndarray:
+    """C = A^F ⊙ s(N^F, l(I), t = 1) for each sampled x0 (B, 14, H, W) -> (B, H, W, 3) in [0, inf)."""
+    from .losses import channels_last, shading_inputs
+    with torch.no_grad():
+        t1 = torch.ones(x0.shape[0], dtype=torch.long)
+        _, light, t_emb = model.features(x0, cond.image.expand(x0.shape[0], -1, -1, -1), t1)
+        albedo, normals = shading_inputs(channels_last(x0))
+        return model.shade(albedo, normals, light, t_emb).numpy()
+
+
 def write_outputs(model: DiffHuman, cond: Conditioning, result: dict, out: Path) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     x0 = result["x0"]
     mask = cond.mask[0, 0].numpy() > 0
     files = []
-    with torch.no_grad():
-        t1 = torch.ones(x0.shape[0], dtype=torch.long)
-        _, light, t_emb = model.features(x0, cond.image.expand(x0.shape[0], -1, -1, -1), t1)
+    shaded_all = shaded_images(model, cond, x0)
     for i in range(x0.shape[0]):
-        cl = x0[i].permute(1, 2, 0)[None]
-        albedo = (cl[..., ALBEDO[0]] + 1) / 2
-        normals = torch.nn.functional.normalize(cl[..., NORMALS[0]], dim=-1)
-        with torch.no_grad():
-            shaded = model.shade(albedo, normals, light[i:i + 1], t_emb[i:i + 1])[0].numpy()
+        shaded = shaded_all[i]
         layers = _layers(x0[i], cond, shaded)
         stem = out / f"sample_{i:02d}"
         write_example(stem.with_suffix(".exr"), layers)

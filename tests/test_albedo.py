@@ -3,7 +3,6 @@ checked against an independent lookup (trimesh UVs at the hit point + PIL) for O
 import shutil
 
 import numpy as np
-import pytest
 import trimesh
 from PIL import Image
 

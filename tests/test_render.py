@@ -115,15 +115,15 @@ def test_broken_scan_among_good_ones_is_reported_and_the_rest_is_complete(inputs
     assert cli.returncode == 1 and "broken/broken.obj" in cli.stderr and "1 failures" in cli.stderr
 
 
+def _write_job(path: Path, job: dict) -> Path:
+    """A job dict as the TOML file the CLI takes (JSON scalars and lists are valid TOML values)."""
+    path.write_text("\n".join(f"[{section}]\n" + "\n".join(f"{k} = {json.dumps(v)}" for k, v in values.items())
+                              for section, values in job.items()) + "\n")
+    return path
+
+
 def _job_args(tmp_path):
-    import tomllib  # noqa: F401 - the job goes to the CLI as a file
-    path = tmp_path / "job.toml"
-    lines = []
-    for section, values in JOB.items():
-        lines.append(f"[{section}]")
-        lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
-    path.write_text("\n".join(lines) + "\n")
-    return ["--job", str(path)]
+    return ["--job", str(_write_job(tmp_path / "job.toml", JOB))]
 
 
 def test_ray_executor_on_a_local_instance_gives_the_same_dataset(inputs, reference, tmp_path):
@@ -140,9 +140,7 @@ def test_ray_executor_on_a_local_instance_gives_the_same_dataset(inputs, referen
 def test_kill_9_mid_job_then_rerun_equals_an_uninterrupted_run(inputs, tmp_path):
     # A slower job (more pixels and samples) so that the kill lands while a shard is being rendered.
     job = {**JOB, "image": {"resolution": 96}, "render": {"spp": 64}}
-    job_file = tmp_path / "slow.toml"
-    job_file.write_text("\n".join(f"[{s}]\n" + "\n".join(f"{k} = {json.dumps(v)}" for k, v in vals.items())
-                                  for s, vals in job.items()) + "\n")
+    job_file = _write_job(tmp_path / "slow.toml", job)
     command = [sys.executable, "-m", "dataprep.cli", "render", "--scans", str(inputs[0]), "--hdri", str(inputs[1]),
                "--job", str(job_file), "--workers", "1", "--no-progress"]
     killed = tmp_path / "killed"

@@ -3,7 +3,7 @@ import numpy as np
 
 from dataprep.cameras import framed_camera
 from dataprep.observe import observe
-from dataprep.scene import bounding_sphere, build_scene
+from dataprep.scene import build_scene
 from dataprep.synth import BACK_MODES_SRGB8, write_ambiguous_scans
 from dataprep.views import prepare_scan
 

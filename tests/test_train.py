@@ -2,7 +2,6 @@
 the tiny config really learns on shards of the synthetic person."""
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
