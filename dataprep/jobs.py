@@ -33,7 +33,8 @@ class ImageSpec:
 @dataclass(frozen=True)
 class CameraSpec:
     model: str = "perspective"       # "perspective" or "orthographic"
-    views_per_scan: int = 8          # view k has yaw 360 k / views_per_scan (+ jitter); yaw 0 = front
+    views_per_scan: int = 8          # view k has yaw yaw_span_deg k / views_per_scan (+ jitter); yaw 0 = front
+    yaw_span_deg: float = 360.0      # arc the views are spread over: 360 = all round, 0 = every view at the front
     yaw_jitter_deg: float = 10.0     # uniform in [-j, j] added to each view's yaw
     pitch_deg: float = 0.0           # mean camera elevation
     pitch_jitter_deg: float = 10.0   # uniform in [-j, j] added to the pitch
@@ -100,7 +101,7 @@ CHOICES = {
 }
 POSITIVE = {("image", "resolution"), ("camera", "views_per_scan"), ("render", "spp"), ("render", "max_depth"),
             ("camera", "margin"), ("output", "examples_per_shard")}
-NON_NEGATIVE = {("camera", "yaw_jitter_deg"), ("camera", "pitch_jitter_deg"), ("camera", "roll_jitter_deg"),
+NON_NEGATIVE = {("camera", "yaw_span_deg"), ("camera", "yaw_jitter_deg"), ("camera", "pitch_jitter_deg"), ("camera", "roll_jitter_deg"),
                 ("lighting", "ev_jitter"), ("scans", "max_faces"), ("scans", "target_height_m")}
 
 

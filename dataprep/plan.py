@@ -82,7 +82,7 @@ def plan_example(job: JobSpec, scan_id: str, view_index: int, hdri_ids: list[str
     cam, light = job.camera, job.lighting
     # Draw every value in a fixed order, whether or not it is used (a zero-width uniform still
     # consumes its draw), so that changing one option does not reshuffle the others.
-    yaw = 360.0 * view_index / cam.views_per_scan + float(rng.uniform(-cam.yaw_jitter_deg, cam.yaw_jitter_deg))
+    yaw = cam.yaw_span_deg * view_index / cam.views_per_scan + float(rng.uniform(-cam.yaw_jitter_deg, cam.yaw_jitter_deg))
     pitch = cam.pitch_deg + float(rng.uniform(-cam.pitch_jitter_deg, cam.pitch_jitter_deg))
     roll = float(rng.uniform(-cam.roll_jitter_deg, cam.roll_jitter_deg)) + 0.0
     fov = float(rng.uniform(*cam.fov_deg))
