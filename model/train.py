@@ -124,7 +124,7 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
                 total.backward()
                 grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
                 optimizer.step()
-                ema.update(model)
+                ema.update(model, step)
                 step += 1
                 record = {"step": step, "loss": total.item(), "lr": lr_at(step - 1, cfg),
                           "grad_norm": float(grad_norm), **{k: v.item() for k, v in losses.items()},
