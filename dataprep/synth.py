@@ -120,13 +120,19 @@ _PART_CELLS = {  # name -> atlas cell, and the colour it is painted with
     "upper_arm_r": _cell(2, 0), "forearm_r": _cell(3, 0), "hand_r": _cell(4, 0),
     "arm_l": _cell(5, 0), "hand_l": _cell(6, 0),
     "leg_r": _cell(0, 1), "leg_l": _cell(1, 1), "foot_r": _cell(2, 1), "foot_l": _cell(3, 1),
-    "backpack": _cell(4, 1),
+    "backpack": _cell(4, 1), "bun": _cell(5, 1),
 }
 # Ambiguous back modes (issue 6): a backpack hidden behind the torso from the front (narrower and
 # shorter than the torso's silhouette), and the back colour. Front geometry and colours never change.
-BACKPACK_CENTRE = (0.0, 1.17, -0.125)   # metres; the torso's back surface is at z = -0.11
-BACKPACK_RADII = (0.11, 0.16, 0.07)     # x, y, z half-extents: inside the torso silhouette (0.17, 0.30)
+BACKPACK_CENTRE = (0.0, 1.17, -0.13)    # metres; the torso's back surface is at z = -0.11
+BACKPACK_RADII = (0.13, 0.22, 0.09)     # x, y, z half-extents: inside the torso silhouette (0.17, 0.30)
 BACK_MODES_SRGB8 = {"blue": BACK_SRGB8, "red": FRONT_SRGB8}
+# Every ambiguous person wears a hair bun that the head hides from the front and that reaches
+# further back than the backpack, so that all four share one bounding box: the canonical frame
+# is centred on the box and the camera frames its sphere, and a box that grew with the backpack
+# would shift and scale the front image and give the mode away.
+BUN_CENTRE = (0.0, HEIGHT_M - 0.105, -0.15)   # the back of the head is at z = -0.10
+BUN_RADII = (0.05, 0.05, 0.085)                # reaches z = -0.235, beyond the pack's -0.22
 
 
 def _ellipsoid_profile(b, rows):
@@ -155,7 +161,7 @@ def _place(verts, centre, axis=(0.0, 1.0, 0.0)):
     return verts @ rot.T + np.asarray(centre, float)
 
 
-def _body_parts(backpack: bool = False):
+def _body_parts(backpack: bool = False, bun: bool = False):
     """[(name, vertices, faces, uv, face_uv)] of the person, in the canonical frame."""
     parts = []
 
@@ -191,12 +197,15 @@ def _body_parts(backpack: bool = False):
     if backpack:
         rx, ry, rz = BACKPACK_RADII
         add("backpack", *_ellipsoid_profile(ry, 24), rx, rz, BACKPACK_CENTRE)
+    if bun:
+        rx, ry, rz = BUN_RADII
+        add("bun", *_ellipsoid_profile(ry, 16), rx, rz, BUN_CENTRE)
     return parts
 
 
 # ----------------------------------------------------------------------------------- texture
 
-def _paint_atlas(seed, back_srgb8=BACK_SRGB8, backpack: bool = False):
+def _paint_atlas(seed, back_srgb8=BACK_SRGB8, backpack: bool = False, bun: bool = False):
     rng = np.random.default_rng(seed)
     skin = SKIN_PALETTE_SRGB8[rng.integers(len(SKIN_PALETTE_SRGB8))]
     img = np.empty((TEXTURE_SIZE, TEXTURE_SIZE, 3), np.uint8)
@@ -213,6 +222,10 @@ def _paint_atlas(seed, back_srgb8=BACK_SRGB8, backpack: bool = False):
             if backpack:  # otherwise the cell stays unused (magenta), as in the plain person's atlas
                 fill(cell, back_srgb8)
             continue
+        if name == "bun":
+            if bun:
+                fill(cell, HAIR_SRGB8)
+            continue
         fill(cell, SHOES_SRGB8 if name.startswith("foot") else skin)
     for name in ("leg_r", "leg_l"):   # denim-like texel noise: a texture, not just a colour
         x0, y0, x1, y1 = _PART_CELLS[name]
@@ -228,23 +241,25 @@ def _paint_atlas(seed, back_srgb8=BACK_SRGB8, backpack: bool = False):
 
 # ---------------------------------------------------------------------------------- writers
 
-def write_synth_person(folder: Path, *, seed: int = 0, back_srgb8=BACK_SRGB8, backpack: bool = False) -> Path:
+def write_synth_person(folder: Path, *, seed: int = 0, back_srgb8=BACK_SRGB8, backpack: bool = False,
+                       bun: bool = False) -> Path:
     """Write synth_person.obj/.mtl and albedo.png into folder; return the OBJ path.
 
     Byte-identical for the same arguments. The seed picks the skin tone and the trouser noise;
     ``back_srgb8`` colours the torso's back (and the backpack), ``backpack`` adds a pack that the
-    torso hides from a front camera. The front never changes.
+    torso hides from a front camera, ``bun`` a hair bun behind the head (see BUN_CENTRE). The front
+    never changes.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(_paint_atlas(seed, tuple(back_srgb8), backpack)).save(folder / "albedo.png")
+    Image.fromarray(_paint_atlas(seed, tuple(back_srgb8), backpack, bun)).save(folder / "albedo.png")
     (folder / "synth_person.mtl").write_text(
         "newmtl synth_person\nKa 0 0 0\nKd 1 1 1\nKs 0 0 0\nillum 1\nmap_Kd albedo.png\n")
 
     lines = ["# procedural person (dataprep.synth): metres, +Y up, facing +Z",
              "mtllib synth_person.mtl", "o synth_person", "usemtl synth_person"]
     v_off = t_off = 0
-    for name, v, f, uv, fuv in _body_parts(backpack):
+    for name, v, f, uv, fuv in _body_parts(backpack, bun):
         lines.append(f"g {name}")
         lines += ["v %.6f %.6f %.6f" % tuple(p) for p in v]
         lines += ["vt %.6f %.6f" % tuple(p) for p in uv]
@@ -320,5 +335,5 @@ def write_ambiguous_scans(root: Path, *, seed: int = 0) -> list[Path]:
     for shape in ("plain", "pack"):
         for colour, srgb8 in BACK_MODES_SRGB8.items():
             paths.append(write_synth_person(Path(root) / f"back_{shape}_{colour}", seed=seed, back_srgb8=srgb8,
-                                            backpack=shape == "pack"))
+                                            backpack=shape == "pack", bun=True))
     return paths

@@ -3,7 +3,7 @@ import numpy as np
 
 from dataprep.cameras import framed_camera
 from dataprep.observe import observe
-from dataprep.scene import build_scene
+from dataprep.scene import bounding_sphere, build_scene
 from dataprep.synth import BACK_MODES_SRGB8, write_ambiguous_scans
 from dataprep.views import prepare_scan
 
@@ -16,14 +16,17 @@ def srgb_decode(byte):
 def test_fronts_are_identical_and_backs_differ_in_colour_and_geometry(tmp_path):
     folders = [p.parent for p in write_ambiguous_scans(tmp_path)]
     assert [f.name for f in folders] == ["back_plain_blue", "back_plain_red", "back_pack_blue", "back_pack_red"]
-    maps = {}
+    maps, scans = {}, {}
     for folder in folders:
-        scan = prepare_scan(folder)
-        # The same camera for all (the plain person's framing): canonicalisation centres each bbox,
-        # so undo it through the recorded transform's translation to compare in one frame.
-        scan.vertices = scan.vertices - scan.transform[:3, 3]
-        camera = framed_camera("perspective", 96, (0.0, 0.875, 0.0), 1.0, yaw_deg=0.0)  # mid-height of 1.75 m
+        scans[folder.name] = scan = prepare_scan(folder)
+        centre, radius = bounding_sphere(scan.vertices)
+        # The framing the renderer gives each person (bounding sphere of the canonical scan).
+        camera = framed_camera("perspective", 96, centre, radius, yaw_deg=0.0)
         maps[folder.name] = observe(build_scene(scan, camera), camera)
+    # The hair bun gives every person the same bounding box, hence the same canonical frame and
+    # framing: a backpack that moved the box would change the front image.
+    for name, scan in scans.items():
+        np.testing.assert_array_equal(scan.transform, scans["back_plain_blue"].transform, err_msg=name)
     ref = maps["back_plain_blue"]
     for name, m in maps.items():
         for layer in ("mask", "albedo_front", "normal_front", "depth_front"):
@@ -36,3 +39,20 @@ def test_fronts_are_identical_and_backs_differ_in_colour_and_geometry(tmp_path):
     pack = maps["back_pack_blue"]["depth_back"][..., 0] - ref["depth_back"][..., 0]
     assert (pack[torso] > 0.03).mean() > 0.2      # the backpack sticks out behind the middle of the torso
     assert np.abs(pack[~torso & mask]).max() < 0.2 and (np.abs(maps["back_plain_red"]["depth_back"] - ref["depth_back"]) < 1e-6).all()
+
+
+def test_fronts_stay_identical_at_the_training_jitter_extremes(tmp_path):
+    """render_jobs/ambiguity_train.toml jitters yaw by +-8 and pitch by +-4 degrees: at the
+    corners of that range the backpack and the bun must still be hidden."""
+    folders = [p.parent for p in write_ambiguous_scans(tmp_path)]
+    scans = {f.name: prepare_scan(f) for f in folders}
+    centre, radius = bounding_sphere(scans["back_plain_blue"].vertices)
+    for yaw in (-8.0, 8.0):
+        for pitch in (-4.0, 4.0):
+            camera = framed_camera("perspective", 64, centre, radius, yaw_deg=yaw % 360.0, pitch_deg=pitch)
+            ref = observe(build_scene(scans["back_plain_blue"], camera), camera)
+            for name in ("back_pack_red",):
+                other = observe(build_scene(scans[name], camera), camera)
+                for layer in ("mask", "albedo_front", "normal_front", "depth_front"):
+                    np.testing.assert_array_equal(other[layer], ref[layer], err_msg=f"{name} {layer} yaw {yaw} pitch {pitch}")
+                assert np.abs(other["depth_back"] - ref["depth_back"]).max() > 0.05   # the pack is there, behind
