@@ -130,8 +130,13 @@ def render_image(model: DiffHuman, features, K, z_ref, mask, chunk: int = 2048) 
 
 def sample(model: DiffHuman, cfg: Config, cond: Conditioning, *, num_samples: int, steps: int = 100,
            eta: float = 0.0, render_every: int = 0, guidance: float = 1.0, seed: int = 0,
-           mesh_resolution: int = 128) -> dict:
-    """Draw ``num_samples`` observation sets and surfaces; sample i depends only on seed + i."""
+           mesh_resolution: int = 128, render_surface: bool = False) -> dict:
+    """Draw ``num_samples`` observation sets and surfaces; sample i depends only on seed + i.
+
+    ``render_surface``: also return "x0_surface", the observation set of the reconstructed
+    surface S^(1) itself (sphere-traced). With render steps the last x0 already is that; with
+    final-only sampling "x0" is generate's last prediction and this adds one render.
+    """
     diffusion = Diffusion(cfg.diffusion)
     if cfg.diffusion.deterministic:
         steps = 1  # one prediction from (x_t = 0, t = T): every "sample" is the same answer
@@ -150,6 +155,11 @@ def sample(model: DiffHuman, cfg: Config, cond: Conditioning, *, num_samples: in
     start = time.perf_counter()
     with torch.no_grad():
         features, _, _ = model.features(x_1, cond.image.expand(num_samples, -1, -1, -1), t_1)
+    x0_surface = None
+    if render_surface:
+        x0_surface = x0 if any(step["render"] for step in timings[-1:]) else render_image(
+            model, features, cond.K.expand(num_samples, -1, -1), cond.z_ref.expand(num_samples),
+            cond.mask.expand(num_samples, -1, -1, -1)).clamp(-1.0, 1.0)
     lo, hi = person_bounds(float(cond.z_ref))
     for i in range(num_samples):
         field = model.field(features[i:i + 1], cond.K, cond.z_ref)
@@ -159,7 +169,7 @@ def sample(model: DiffHuman, cfg: Config, cond: Conditioning, *, num_samples: in
         meshes.append(result.mesh)
         reasons.append(result.reason)
     mesh_seconds = time.perf_counter() - start
-    return {"x0": x0, "meshes": meshes, "mesh_reasons": reasons, "seeds": seeds, "steps": timings,
+    return {"x0": x0, "x0_surface": x0_surface, "meshes": meshes, "mesh_reasons": reasons, "seeds": seeds, "steps": timings,
             "seconds": {"denoising": loop_seconds, "surface": mesh_seconds,
                         "per_sample": (loop_seconds + mesh_seconds) / num_samples}}
 
@@ -177,9 +187,11 @@ def _layers(x0_sample: torch.Tensor, cond: Conditioning, shaded: np.ndarray) -> 
     return layers
 
 
-def heatmap(variance: np.ndarray, mask: np.ndarray) -> Image.Image:
-    """Per-pixel variance -> a black-red-yellow-white PNG, scaled to the 99th percentile in the mask."""
-    scale = np.percentile(variance[mask], 99) if mask.any() else 1.0
+def heatmap(variance: np.ndarray, mask: np.ndarray, scale: float | None = None) -> Image.Image:
+    """Per-pixel variance -> a black-red-yellow-white PNG; white = ``scale``, by default the 99th
+    percentile in the mask (pass one scale to make several maps comparable)."""
+    if scale is None:
+        scale = np.percentile(variance[mask], 99) if mask.any() else 1.0
     v = np.clip(variance / max(scale, 1e-12), 0, 1)
     rgb = np.stack([np.clip(3 * v, 0, 1), np.clip(3 * v - 1, 0, 1), np.clip(3 * v - 2, 0, 1)], -1)
     rgb[~mask] = 0.15

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from dataprep.execute import run_job
@@ -11,6 +12,9 @@ from dataprep.jobs import parse_job
 from dataprep.synth import write_synth_inputs
 from model import cli
 from model.config import tiny
+from model.diffusion import Diffusion
+from model.sample import from_shard_example, load_model, make_denoiser, render_image, sample
+from model.samplers import FINAL_ONLY, ddim_sample, initial_noise
 from model.train import train
 
 JOB = {"image": {"resolution": 64}, "camera": {"views_per_scan": 2}, "render": {"spp": 4},
@@ -106,3 +110,28 @@ def test_eval_writes_json_and_a_paper_style_table(trained, tmp_path, capsys):
     assert report["lpips"].startswith("not computed")  # never a faked number
     table = (out / "metrics.md").read_text()
     assert "best of N = 2" in table and "mean ± std" in table and "Alb. B PSNR" in table
+
+
+def test_render_surface_is_the_render_of_the_last_surface(trained):
+    """sample(render_surface=True): final only adds one render of S^(1)(x_1, I), which equals a
+    render of the features the sampler's last step saw; with render steps it is the last x0."""
+    root, checkpoint = trained
+    model, cfg = load_model(checkpoint)
+    cond = from_shard_example(root / "shards", "synth_person_v000", cfg.network.resolution)
+    final = sample(model, cfg, cond, num_samples=2, steps=3, render_every=0, mesh_resolution=32, render_surface=True)
+    plain = sample(model, cfg, cond, num_samples=2, steps=3, render_every=0, mesh_resolution=32)
+    assert torch.equal(plain["x0"], final["x0"]) and plain["x0_surface"] is None
+    # Rebuild x_1 as the sampler does (3 DDIM steps from seeds 0 and 1) and render its surface.
+    trace = {}
+    x_T, generators = initial_noise((14, *cond.mask.shape[2:]), [0, 1])
+    ddim_sample(make_denoiser(model, cond, 2, 1.0, trace), x_T, cond.mask.expand(2, -1, -1, -1),
+                Diffusion(cfg.diffusion), 3, 0.0, generators, FINAL_ONLY)
+    x_1, t_1 = trace["last"]
+    with torch.no_grad():
+        features, _, _ = model.features(x_1, cond.image.expand(2, -1, -1, -1), t_1)
+    expected = render_image(model, features, cond.K.expand(2, -1, -1), cond.z_ref.expand(2),
+                            cond.mask.expand(2, -1, -1, -1)).clamp(-1, 1)
+    torch.testing.assert_close(final["x0_surface"], expected)
+    assert not torch.equal(final["x0_surface"], final["x0"])      # the render, not generate's x0
+    every = sample(model, cfg, cond, num_samples=1, steps=2, render_every=1, mesh_resolution=32, render_surface=True)
+    assert every["x0_surface"] is every["x0"]
