@@ -1,0 +1,347 @@
+"""The paper's central claims, checked on data that is ambiguous by construction (issue 6).
+
+    .venv/bin/python -m experiments.ambiguity --preset ci   --out out/ambiguity_ci   # tests/test_ambiguity.py
+    .venv/bin/python -m experiments.ambiguity --preset full --out out/ambiguity      # docs/ambiguity.md
+
+Data: four synthetic people that are identical from the front and whose backs come in two
+colours and two shapes (dataprep.synth.write_ambiguous_scans), rendered by `dataprep render`
+from the front only (render_jobs/ambiguity_train.toml), plus one fixed front view of each
+(render_jobs/ambiguity_test.toml) whose back maps are the four modes. Two models from the same
+code and budget: the tiny DiffHuman, and its deterministic ablation (diffusion.deterministic:
+no diffusion input, the PHORHUM-like baseline). Then, per test image, N samples drawn with the
+paper's default strategy (generate everywhere, render the surface once at the end), and a
+comparison of render strategies on the first test image. experiments/modes.py defines how a
+back is placed between the modes. Writes results.json, report.md and figures/ under --out.
+
+Every expensive stage keeps its output and is skipped when it is complete, so a killed run
+resumes: inputs, renders (dataprep's own resume), training (model train's exact resume, both
+models). The evaluation (about two minutes) runs again each time.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import multiprocessing
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dataprep.execute import run_job
+from dataprep.jobs import load_job
+from dataprep.shards import read_shard
+from dataprep.synth import write_ambiguous_scans, write_synth_hdri
+from model import config as model_config
+from model.data import expand_shards
+from model.metrics import angular_error_deg, psnr
+from model.normalise import ALBEDO, NORMALS
+from model.sample import conditioning_from_example, load_model, sample
+from model.train import train
+
+from . import figures, modes
+
+ROOT = Path(__file__).resolve().parents[1]
+TRAIN_JOB = ROOT / "render_jobs" / "ambiguity_train.toml"
+TEST_JOB = ROOT / "render_jobs" / "ambiguity_test.toml"
+HDRI_SEEDS = (0, 1, 2)                  # three procedural skies (sun direction and colours differ)
+STRATEGIES = {"every step": 1, "every 10": 10, "every 25": 25, "final only": 0}
+BEST_OF = (1, 5, 10)
+
+
+@dataclass(frozen=True)
+class Preset:
+    resolution: int         # pixels (both jobs and the model)
+    views_per_scan: int     # training views per person (all from the front)
+    train_steps: int        # optimiser steps, the same for both models
+    lr: float               # AdamW peak learning rate (tiny preset: 3e-4)
+    schedule: str           # noise schedule (tiny preset: "linear")
+    render_patch: int       # side of the training render patch (tiny preset: 16)
+    samples: int            # diffusion samples per test image (final only)
+    strategy_samples: int   # samples per render strategy on the first test image
+    ddim_steps: int         # DDIM steps of every strategy
+    mesh_resolution: int    # marching-cubes grid of the final surface (part of s / sample)
+
+
+PRESETS = {
+    "ci": Preset(resolution=32, views_per_scan=48, train_steps=2500, lr=1e-3, schedule="cosine", render_patch=8,
+                 samples=16, strategy_samples=2, ddim_steps=50, mesh_resolution=64),
+    "full": Preset(resolution=32, views_per_scan=96, train_steps=8000, lr=5e-4, schedule="cosine", render_patch=8,
+                   samples=32, strategy_samples=8, ddim_steps=50, mesh_resolution=128),
+}
+
+
+def model_configs(preset: Preset) -> dict[str, model_config.Config]:
+    """The tiny config at the preset's resolution and budget, and its deterministic ablation."""
+    base = model_config.tiny()
+    base = dataclasses.replace(
+        base, network=dataclasses.replace(base.network, resolution=preset.resolution),
+        render=dataclasses.replace(base.render, patch=preset.render_patch),
+        diffusion=dataclasses.replace(base.diffusion, schedule=preset.schedule),
+        train=dataclasses.replace(base.train, max_steps=preset.train_steps, lr=preset.lr, warmup_steps=100,
+                                  checkpoint_every=max(1, preset.train_steps // 8)))
+    return {"diffusion": base,
+            "deterministic": dataclasses.replace(base, diffusion=dataclasses.replace(base.diffusion, deterministic=True))}
+
+
+# ------------------------------------------------------------------------------------- stages
+
+def make_inputs(out: Path) -> tuple[Path, Path]:
+    scans, hdri = out / "inputs" / "scans", out / "inputs" / "hdri"
+    if not (out / "inputs" / "done").is_file():
+        write_ambiguous_scans(scans)
+        for seed in HDRI_SEEDS:
+            write_synth_hdri(hdri / f"sky_{seed}.exr", seed=seed)
+        (out / "inputs" / "done").write_text("")
+    return scans, hdri
+
+
+def render(out: Path, preset: Preset, scans: Path, hdri: Path, log) -> dict:
+    seconds = {}
+    for name, path, views in (("train", TRAIN_JOB, preset.views_per_scan), ("test", TEST_JOB, 1)):
+        job = load_job(path)
+        job = dataclasses.replace(job, image=dataclasses.replace(job.image, resolution=preset.resolution),
+                                  camera=dataclasses.replace(job.camera, views_per_scan=views),
+                                  output=dataclasses.replace(job.output, examples_per_shard=views))
+        start = time.perf_counter()
+        summary = run_job(job, scans, hdri, out / "data" / name, workers=min(2, os.cpu_count() or 1),
+                          progress=False)
+        if summary.broken_shards or summary.failures:
+            raise RuntimeError(f"rendering {name} failed: {summary.broken_shards or summary.failures}")
+        seconds[name] = round(time.perf_counter() - start, 2)
+        log(f"render {name}: {summary.examples} examples in {seconds[name]} s")
+    return seconds
+
+
+def _train_one(name: str, cfg, shards: Path, run: Path, threads: int) -> None:
+    """One model, in its own process with its own share of the cores. run/training_seconds.json
+    sums the seconds of the runs that reached the end (a killed run's steps are redone from its
+    last checkpoint on resume and counted then; its lost minutes are not)."""
+    torch.set_num_threads(threads)
+    record = run / "training_seconds.json"
+    spent = json.loads(record.read_text()) if record.is_file() else {"seconds": 0.0, "steps": 0}
+    start = time.perf_counter()
+    result = train(cfg, shards, run, resume=True, progress=False)
+    if result["history"]:
+        spent = {"seconds": spent["seconds"] + time.perf_counter() - start,
+                 "steps": spent["steps"] + len(result["history"]), "threads": threads}
+        record.write_text(json.dumps(spent))
+
+
+def train_models(out: Path, preset: Preset, log) -> dict:
+    """Train both models side by side, one process each (resuming a killed run). Two single-
+    threaded trainings beat two after one another with two threads: these small networks
+    scale badly across threads (measured: 14 examples/s per process with 1 thread each, 9 with
+    2 threads for one process)."""
+    configs = model_configs(preset)
+    threads = max(1, (os.cpu_count() or 1) // len(configs))
+    context = multiprocessing.get_context("spawn")
+    workers = {name: context.Process(target=_train_one, args=(name, cfg, out / "data" / "train", out / "runs" / name,
+                                                               threads), name=f"train-{name}")
+               for name, cfg in configs.items()}
+    for worker in workers.values():
+        worker.start()
+    for name, worker in workers.items():
+        worker.join()
+        if worker.exitcode != 0:
+            raise RuntimeError(f"training {name} failed (exit code {worker.exitcode}); see {out / 'runs' / name}; "
+                               "rerun the same command to resume from its last checkpoint")
+    timing = {}
+    for name in configs:
+        record = out / "runs" / name / "training_seconds.json"
+        spent = json.loads(record.read_text()) if record.is_file() else {"seconds": float("nan"), "steps": 0}
+        timing[name] = {**spent, "s_per_step": spent["seconds"] / max(1, spent["steps"])}
+        log(f"train {name}: {spent['steps']} steps, {spent['seconds']:.0f} s")
+    return timing
+
+
+def test_examples(out: Path, resolution: int) -> dict:
+    """mode -> Conditioning of that person's test view (its own image and its own true x0)."""
+    conds = {}
+    for path in expand_shards(out / "data" / "test"):
+        for example in read_shard(path):
+            conds[example.meta["scan"]["id"].removeprefix("back_")] = conditioning_from_example(example, resolution)
+    missing = set(modes.MODES) - set(conds)
+    if missing:
+        raise RuntimeError(f"{out / 'data' / 'test'}: no test view of {sorted(missing)}")
+    return {name: conds[name] for name in modes.MODES}
+
+
+def channels_last(x: torch.Tensor) -> np.ndarray:
+    return x.permute(0, 2, 3, 1).numpy()
+
+
+def ambiguity_check(conds: dict, truth: dict, mask: np.ndarray) -> dict:
+    """The four test inputs must agree on everything a model sees: mask, front maps (exactly),
+    and the conditioning image (up to path-tracing noise)."""
+    first = modes.MODES[0]
+    masks = [c.mask[0, 0].numpy() > 0 for c in conds.values()]
+    return {"masks_identical": all((m == masks[0]).all() for m in masks),
+            "front_maps_max_abs_difference": max(float(np.abs(truth[n][..., modes.FRONT] - truth[first][..., modes.FRONT]).max())
+                                                 for n in modes.MODES),
+            "image_rms_difference": max(float(np.sqrt(((conds[n].image - conds[first].image)[0].permute(1, 2, 0).numpy()[mask] ** 2).mean()))
+                                        for n in modes.MODES),
+            "back_rms_between_modes": {f"{a} vs {b}": modes.back_rmse(truth[a], truth[b], mask)
+                                       for i, a in enumerate(modes.MODES) for b in modes.MODES[i + 1:]}}
+
+
+def placement(x: np.ndarray, truth: dict, mask: np.ndarray) -> dict:
+    coords = {factor: modes.coordinate(x, truth, mask, factor) for factor in modes.FACTORS}
+    return {"lambda": coords, "mode": modes.classify(coords), **modes.distances(x, truth, mask)}
+
+
+def image_errors(x: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict:
+    out = {}
+    for side, index in (("front", 0), ("back", 1)):
+        a, b = (x[..., ALBEDO[index]] + 1) / 2, (target[..., ALBEDO[index]] + 1) / 2
+        out[f"albedo_{side}_psnr"] = psnr(a, b, mask)
+        out[f"normal_{side}_angle"] = angular_error_deg(x[..., NORMALS[index]], target[..., NORMALS[index]], mask)
+    return out
+
+
+KINDS = {  # which observation set of a sample is analysed
+    "surface": "x0_surface",   # rendered from the reconstructed surface S^(1): the 3D human itself
+    "generated": "x0",         # h's last generated estimate x0_bar (what the paper's heat-maps show)
+}
+
+
+def analyse(x: np.ndarray, truth: dict, case: str, mask: np.ndarray) -> dict:
+    return {**placement(x, truth, mask), **image_errors(x, truth[case], mask)}
+
+
+def evaluate(out: Path, preset: Preset, log) -> dict:
+    torch.manual_seed(0)
+    models = {name: load_model(out / "runs" / name / "checkpoint.pt")[0] for name in ("diffusion", "deterministic")}
+    cfg = models["diffusion"].cfg
+    conds = test_examples(out, preset.resolution)
+    truth = {name: channels_last(c.x0)[0] for name, c in conds.items()}
+    mask = conds[modes.MODES[0]].mask[0, 0].numpy() > 0
+    report = {"preset": dataclasses.asdict(preset), "ambiguity": ambiguity_check(conds, truth, mask),
+              "regions": {f: int(modes.factor_region(truth, mask, f).sum()) for f in modes.FACTORS},
+              "mask_pixels": int(mask.sum())}
+
+    # Deterministic baseline: one answer per input (x_t = 0, t = T).
+    deterministic, det_x = {}, {}
+    for case, cond in conds.items():
+        result = sample(models["deterministic"], models["deterministic"].cfg, cond, num_samples=1, steps=1,
+                        mesh_resolution=preset.mesh_resolution, render_surface=True)
+        det_x[case] = {kind: channels_last(result[key])[0] for kind, key in KINDS.items()}
+        deterministic[case] = {kind: analyse(det_x[case][kind], truth, case, mask) for kind in KINDS}
+    report["deterministic"] = deterministic
+
+    # Diffusion: N samples per input, the paper's default strategy; seeds differ per input.
+    per_case, samples_x = {}, {}
+    for k, (case, cond) in enumerate(conds.items()):
+        start = time.perf_counter()
+        result = sample(models["diffusion"], cfg, cond, num_samples=preset.samples, steps=preset.ddim_steps,
+                        render_every=0, seed=1000 * k, mesh_resolution=preset.mesh_resolution, render_surface=True)
+        samples_x[case] = {kind: channels_last(result[key]) for kind, key in KINDS.items()}
+        per_case[case] = {"samples": [{kind: analyse(samples_x[case][kind][i], truth, case, mask) for kind in KINDS}
+                                      for i in range(preset.samples)],
+                          "seconds_per_sample": result["seconds"]["per_sample"],
+                          "variance": {kind: modes.variance_ratio(samples_x[case][kind], mask) for kind in KINDS}}
+        log(f"diffusion samples of {case}: {preset.samples} in {time.perf_counter() - start:.1f} s")
+    report["diffusion"] = per_case
+    report["summary"] = {kind: summarise(per_case, deterministic, kind) for kind in KINDS}
+    report["best_of_n"] = {kind: best_of_n_table(per_case, kind) for kind in KINDS}
+    report["strategies"] = compare_strategies(models["diffusion"], cfg, conds, truth, mask, preset, log)
+    figures.write_all(out / "figures", channels_last(conds[modes.MODES[0]].image)[0], truth, mask, det_x, samples_x,
+                      report)
+    return report
+
+
+def _valid(value: float) -> bool:
+    return min(abs(value), abs(value - 1.0)) <= modes.TOLERANCE
+
+
+def summarise(per_case: dict, deterministic: dict, kind: str) -> dict:
+    samples = [s[kind] for case in per_case.values() for s in case["samples"]]
+    dets = [d[kind] for d in deterministic.values()]
+    counts = {name: sum(s["mode"] == name for s in samples) for name in modes.MODES}
+    variances = [case["variance"][kind] for case in per_case.values()]
+    return {
+        "samples": len(samples),
+        "mode_fraction": {name: counts[name] / len(samples) for name in modes.MODES},
+        "invalid_fraction": sum(s["mode"] is None for s in samples) / len(samples),
+        "colour_valid_fraction": sum(_valid(s["lambda"]["colour"]) for s in samples) / len(samples),
+        "shape_valid_fraction": sum(_valid(s["lambda"]["shape"]) for s in samples) / len(samples),
+        "colour_fraction_red": sum(s["lambda"]["colour"] > 0.5 for s in samples) / len(samples),
+        "shape_fraction_pack": sum(s["lambda"]["shape"] > 0.5 for s in samples) / len(samples),
+        "diffusion_nearest_rmse": float(np.mean([s["nearest_rmse"] for s in samples])),
+        "diffusion_mean_rmse": float(np.mean([s["mean_rmse"] for s in samples])),
+        "deterministic_nearest_rmse": float(np.mean([d["nearest_rmse"] for d in dets])),
+        "deterministic_mean_rmse": float(np.mean([d["mean_rmse"] for d in dets])),
+        "deterministic_lambda": {f: float(np.mean([d["lambda"][f] for d in dets])) for f in modes.FACTORS},
+        "variance": {name: {side: float(np.mean([v[name][side] for v in variances])) for side in ("front", "back", "ratio")}
+                     for name in variances[0]},
+    }
+
+
+def best_of_n_table(per_case: dict, kind: str) -> dict:
+    """Best-of-N (first N seeds) and the mean over all samples, averaged over the test inputs;
+    each input's own back is the ground truth, so only a sample in the right mode scores well."""
+    metrics = {"albedo_front_psnr": True, "albedo_back_psnr": True, "normal_front_angle": False, "normal_back_angle": False}
+    table = {}
+    for name, higher in metrics.items():
+        row = {f"best_of_{n}": float(np.mean([modes.best_of_n([s[kind][name] for s in case["samples"]], n, higher)
+                                              for case in per_case.values()])) for n in BEST_OF}
+        row["mean"] = float(np.mean([s[kind][name] for case in per_case.values() for s in case["samples"]]))
+        table[name] = row
+    return table
+
+
+def compare_strategies(model, cfg, conds, truth, mask, preset: Preset, log) -> dict:
+    """s / sample and quality per render strategy, same seeds, on the first test input."""
+    case = modes.MODES[0]
+    out = {}
+    for label, every in STRATEGIES.items():
+        result = sample(model, cfg, conds[case], num_samples=preset.strategy_samples, steps=preset.ddim_steps,
+                        render_every=every, seed=77, mesh_resolution=preset.mesh_resolution, render_surface=True)
+        xs = channels_last(result["x0_surface"])
+        rows = [placement(x, truth, mask) for x in xs]
+        # Back albedo error to the nearest mode (albedo units, [0, 1]): the back is ambiguous, so
+        # the right target is whichever mode the sample chose; front albedo against the truth.
+        nearest = [float(np.sqrt(np.mean(((x[..., ALBEDO[1]] - truth[r["nearest"]][..., ALBEDO[1]])[mask] / 2) ** 2)))
+                   for x, r in zip(xs, rows)]
+        out[label] = {"render_every": every, "seconds_per_sample": result["seconds"]["per_sample"],
+                      # render passes: the loop's render steps; final only renders the surface once
+                      "render_passes": max(1, sum(step["render"] for step in result["steps"])),
+                      "back_albedo_rmse_nearest_mode": float(np.mean(nearest)),
+                      "albedo_front_psnr": float(np.mean([image_errors(x, truth[case], mask)["albedo_front_psnr"] for x in xs])),
+                      "valid_fraction": float(np.mean([r["mode"] is not None for r in rows]))}
+        log(f"strategy {label}: {out[label]['seconds_per_sample']:.2f} s / sample")
+    out["speedup_final_only_vs_every_step"] = out["every step"]["seconds_per_sample"] / out["final only"]["seconds_per_sample"]
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="full")
+    parser.add_argument("--out", type=Path, default=Path("out/ambiguity"))
+    parser.add_argument("--train-steps", type=int, default=None, help="override the preset's training budget")
+    args = parser.parse_args(argv)
+    preset = PRESETS[args.preset]
+    if args.train_steps is not None:
+        preset = dataclasses.replace(preset, train_steps=args.train_steps)
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    log = lambda message: print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)  # noqa: E731
+    start = time.perf_counter()
+    scans, hdri = make_inputs(out)
+    render_seconds = render(out, preset, scans, hdri, log)
+    training = train_models(out, preset, log)
+    report = evaluate(out, preset, log)
+    report["seconds"] = {"render": render_seconds, "training": training,
+                         "this_run_total": round(time.perf_counter() - start, 1)}
+    (out / "results.json").write_text(json.dumps(report, indent=1, default=float))
+    (out / "report.md").write_text(figures.markdown_report(report))
+    log(f"wrote {out / 'results.json'} and {out / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

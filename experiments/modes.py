@@ -1,0 +1,101 @@
+"""Where a sampled back lies between the ambiguity experiment's four modes (pure numpy).
+
+The four ambiguous people (dataprep.synth.write_ambiguous_scans) form a 2 x 2 design: back
+colour (blue, red) x back shape (plain, backpack). Each factor gets a coordinate lambda that is
+0 at one mode, 1 at the other and 0.5 at their mean: the least-squares position of the sample
+along the line between the two modes' observations, over the pixels where they differ,
+
+    lambda = <x - m0, m1 - m0>_R / |m1 - m0|^2_R
+
+(colour: back albedo; shape: back normals and back depth). A sample is *valid* when both of its
+coordinates are within TOLERANCE of 0 or 1 (near a mode, not in between: a blurry mean scores
+0.5) and then matches the mode at the corner it is near. Everything here works on observation
+sets in the model's normalised units, channels last (H, W, 14), and a boolean mask (H, W).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from model.normalise import ALBEDO, DEPTHS, NORMALS
+
+MODES = ("plain_blue", "plain_red", "pack_blue", "pack_red")   # scan ids are back_<mode>
+TOLERANCE = 0.25        # |lambda - 0| or |lambda - 1| at most this: a sample "matches" that side
+DIFFERENCE = 0.05       # per-pixel L1 (normalised units) above which two modes differ there
+BACK = np.r_[ALBEDO[1], NORMALS[1], DEPTHS[1]]
+FRONT = np.r_[ALBEDO[0], NORMALS[0], DEPTHS[0]]
+FACTORS = {  # factor -> (channels, mode pairs averaged into the "0" and "1" ends)
+    "colour": (np.r_[ALBEDO[1]], (("plain_blue", "pack_blue"), ("plain_red", "pack_red"))),
+    "shape": (np.r_[NORMALS[1], DEPTHS[1]], (("plain_blue", "plain_red"), ("pack_blue", "pack_red"))),
+}
+FACTOR_VALUES = {"colour": ("blue", "red"), "shape": ("plain", "pack")}
+
+
+def factor_ends(modes: dict[str, np.ndarray], factor: str) -> tuple[np.ndarray, np.ndarray]:
+    channels, (zero, one) = FACTORS[factor]
+    m0 = np.mean([modes[name][..., channels] for name in zero], axis=0)
+    m1 = np.mean([modes[name][..., channels] for name in one], axis=0)
+    return m0, m1
+
+
+def factor_region(modes: dict[str, np.ndarray], mask: np.ndarray, factor: str) -> np.ndarray:
+    """Pixels of the mask where the factor's two ends differ (L1 over its channels > DIFFERENCE)."""
+    m0, m1 = factor_ends(modes, factor)
+    return mask & (np.abs(m1 - m0).sum(-1) > DIFFERENCE)
+
+
+def coordinate(x: np.ndarray, modes: dict[str, np.ndarray], mask: np.ndarray, factor: str) -> float:
+    """lambda of one observation set x (H, W, 14) for one factor (see the module docstring)."""
+    channels, _ = FACTORS[factor]
+    m0, m1 = factor_ends(modes, factor)
+    region = factor_region(modes, mask, factor)
+    if not region.any():
+        raise ValueError(f"the modes do not differ in {factor} on any pixel of the mask")
+    direction = (m1 - m0)[region]
+    return float(((x[..., channels][region] - m0[region]) * direction).sum() / (direction ** 2).sum())
+
+
+def classify(coordinates: dict[str, float], tolerance: float = TOLERANCE) -> str | None:
+    """The mode a sample matches ("plain_blue", ...), or None when any factor is in between or beyond."""
+    picks = {}
+    for factor, value in coordinates.items():
+        if abs(value) <= tolerance:
+            picks[factor] = FACTOR_VALUES[factor][0]
+        elif abs(value - 1.0) <= tolerance:
+            picks[factor] = FACTOR_VALUES[factor][1]
+        else:
+            return None
+    return f"{picks['shape']}_{picks['colour']}"
+
+
+def back_rmse(x: np.ndarray, target: np.ndarray, mask: np.ndarray) -> float:
+    """Root mean square difference over the back channels (albedo, normals, depth) on the mask."""
+    return float(np.sqrt(np.mean((x[..., BACK][mask] - target[..., BACK][mask]) ** 2)))
+
+
+def distances(x: np.ndarray, modes: dict[str, np.ndarray], mask: np.ndarray) -> dict:
+    """Back RMSE to each mode, to the nearest one and to the per-pixel mean of the modes."""
+    to_modes = {name: back_rmse(x, modes[name], mask) for name in MODES}
+    mean = np.mean([modes[name] for name in MODES], axis=0)
+    nearest = min(to_modes, key=to_modes.get)
+    return {"modes": to_modes, "nearest": nearest, "nearest_rmse": to_modes[nearest],
+            "mean_rmse": back_rmse(x, mean, mask)}
+
+
+def variance_ratio(samples: np.ndarray, mask: np.ndarray) -> dict:
+    """Per-pixel variance over samples (N, H, W, 14), averaged over its channels and the mask,
+    front and back, per layer kind and for all of them; ratio = back / front."""
+    variance = samples.var(axis=0)
+    out = {}
+    for name, (front, back) in {"albedo": ALBEDO, "normal": NORMALS, "depth": DEPTHS,
+                                "all": (FRONT, BACK)}.items():
+        f, b = float(variance[..., front].mean(-1)[mask].mean()), float(variance[..., back].mean(-1)[mask].mean())
+        out[name] = {"front": f, "back": b, "ratio": b / f if f > 0 else float("inf")}
+    return out
+
+
+def best_of_n(values: list[float], n: int, higher_is_better: bool) -> float:
+    """The best of the first n values (the samples are ordered by seed, so N = 1, 5, 10 nest)."""
+    head = values[:n]
+    if len(head) < n:
+        raise ValueError(f"best of {n} needs {n} samples, got {len(values)}")
+    return float(max(head) if higher_is_better else min(head))
