@@ -135,8 +135,8 @@ def _train_one(name: str, cfg, shards: Path, run: Path, threads: int) -> None:
 def train_models(out: Path, preset: Preset, log) -> dict:
     """Train both models side by side, one process each (resuming a killed run). Two single-
     threaded trainings beat two after one another with two threads: these small networks
-    scale badly across threads (measured: 14 examples/s per process with 1 thread each, 9 with
-    2 threads for one process)."""
+    scale badly across threads (measured at 32 px, patch 8: 13-14 examples/s per process with
+    1 thread each, 11.9 for one process with 2 threads)."""
     configs = model_configs(preset)
     threads = max(1, (os.cpu_count() or 1) // len(configs))
     context = multiprocessing.get_context("spawn")
