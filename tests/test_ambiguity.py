@@ -59,8 +59,9 @@ def test_diffusion_samples_both_colour_modes_and_not_in_between(results):
     samples = [s[KIND]["lambda"]["colour"] for case in results["diffusion"].values() for s in case["samples"]]
     near_blue = sum(abs(v) <= TOLERANCE for v in samples)
     near_red = sum(abs(v - 1.0) <= TOLERANCE for v in samples)
+    in_between = len(samples) - near_blue - near_red
     assert near_blue > 0 and near_red > 0, samples
-    assert 1.0 - (near_blue + near_red) / len(samples) <= MAX_INVALID, samples
+    assert in_between <= MAX_INVALID * len(samples), samples
 
 
 @pytest.mark.slow
