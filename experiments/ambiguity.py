@@ -37,6 +37,7 @@ from dataprep.jobs import load_job
 from dataprep.shards import read_shard
 from dataprep.synth import write_ambiguous_scans, write_synth_hdri
 from model import config as model_config
+from model import losses
 from model.data import expand_shards
 from model.metrics import angular_error_deg, psnr
 from model.normalise import ALBEDO, NORMALS
@@ -159,7 +160,7 @@ def train_models(out: Path, preset: Preset, log) -> dict:
     return timing
 
 
-def test_examples(out: Path, resolution: int) -> dict:
+def load_test_inputs(out: Path, resolution: int) -> dict:
     """mode -> Conditioning of that person's test view (its own image and its own true x0)."""
     conds = {}
     for path in expand_shards(out / "data" / "test"):
@@ -172,7 +173,7 @@ def test_examples(out: Path, resolution: int) -> dict:
 
 
 def channels_last(x: torch.Tensor) -> np.ndarray:
-    return x.permute(0, 2, 3, 1).numpy()
+    return losses.channels_last(x).numpy()
 
 
 def ambiguity_check(conds: dict, truth: dict, mask: np.ndarray) -> dict:
@@ -217,7 +218,7 @@ def evaluate(out: Path, preset: Preset, log) -> dict:
     torch.manual_seed(0)
     models = {name: load_model(out / "runs" / name / "checkpoint.pt")[0] for name in ("diffusion", "deterministic")}
     cfg = models["diffusion"].cfg
-    conds = test_examples(out, preset.resolution)
+    conds = load_test_inputs(out, preset.resolution)
     truth = {name: channels_last(c.x0)[0] for name, c in conds.items()}
     mask = conds[modes.MODES[0]].mask[0, 0].numpy() > 0
     report = {"preset": dataclasses.asdict(preset), "ambiguity": ambiguity_check(conds, truth, mask),
@@ -254,10 +255,6 @@ def evaluate(out: Path, preset: Preset, log) -> dict:
     return report
 
 
-def _valid(value: float) -> bool:
-    return min(abs(value), abs(value - 1.0)) <= modes.TOLERANCE
-
-
 def summarise(per_case: dict, deterministic: dict, kind: str) -> dict:
     samples = [s[kind] for case in per_case.values() for s in case["samples"]]
     dets = [d[kind] for d in deterministic.values()]
@@ -267,8 +264,8 @@ def summarise(per_case: dict, deterministic: dict, kind: str) -> dict:
         "samples": len(samples),
         "mode_fraction": {name: counts[name] / len(samples) for name in modes.MODES},
         "invalid_fraction": sum(s["mode"] is None for s in samples) / len(samples),
-        "colour_valid_fraction": sum(_valid(s["lambda"]["colour"]) for s in samples) / len(samples),
-        "shape_valid_fraction": sum(_valid(s["lambda"]["shape"]) for s in samples) / len(samples),
+        "colour_valid_fraction": sum(modes.side(s["lambda"]["colour"]) is not None for s in samples) / len(samples),
+        "shape_valid_fraction": sum(modes.side(s["lambda"]["shape"]) is not None for s in samples) / len(samples),
         "colour_fraction_red": sum(s["lambda"]["colour"] > 0.5 for s in samples) / len(samples),
         "shape_fraction_pack": sum(s["lambda"]["shape"] > 0.5 for s in samples) / len(samples),
         "diffusion_nearest_rmse": float(np.mean([s["nearest_rmse"] for s in samples])),

@@ -54,17 +54,21 @@ def coordinate(x: np.ndarray, modes: dict[str, np.ndarray], mask: np.ndarray, fa
     return float(((x[..., channels][region] - m0[region]) * direction).sum() / (direction ** 2).sum())
 
 
+def side(value: float, tolerance: float = TOLERANCE) -> int | None:
+    """0 or 1: the end of a factor a coordinate is within ``tolerance`` of; None in between or beyond."""
+    if abs(value) <= tolerance:
+        return 0
+    if abs(value - 1.0) <= tolerance:
+        return 1
+    return None
+
+
 def classify(coordinates: dict[str, float], tolerance: float = TOLERANCE) -> str | None:
     """The mode a sample matches ("plain_blue", ...), or None when any factor is in between or beyond."""
-    picks = {}
-    for factor, value in coordinates.items():
-        if abs(value) <= tolerance:
-            picks[factor] = FACTOR_VALUES[factor][0]
-        elif abs(value - 1.0) <= tolerance:
-            picks[factor] = FACTOR_VALUES[factor][1]
-        else:
-            return None
-    return f"{picks['shape']}_{picks['colour']}"
+    sides = {factor: side(value, tolerance) for factor, value in coordinates.items()}
+    if None in sides.values():
+        return None
+    return f"{FACTOR_VALUES['shape'][sides['shape']]}_{FACTOR_VALUES['colour'][sides['colour']]}"
 
 
 def back_rmse(x: np.ndarray, target: np.ndarray, mask: np.ndarray) -> float:
