@@ -1,6 +1,7 @@
 """One view of one scan under one environment -> one example (layers + metadata)."""
 from __future__ import annotations
 
+import functools
 import platform
 from dataclasses import dataclass
 from importlib import metadata as importlib_metadata
@@ -21,6 +22,11 @@ VERSIONED_PACKAGES = ("diffhuman-toolkit", "mitsuba", "drjit", "numpy", "trimesh
 
 
 def software_versions() -> dict:
+    return dict(_software_versions())
+
+
+@functools.cache  # the installed versions cannot change under a running process; ~ms per lookup
+def _software_versions() -> dict:
     versions = {"python": platform.python_version(), "mitsuba_variant": current_variant()}
     for name in VERSIONED_PACKAGES:
         try:
@@ -63,7 +69,7 @@ def render_example(rs: RenderScene, scan: Scan, environment: Environment | None,
             "mean_luminance": environment.mean_luminance, "normalisation": environment.normalisation,
             "scale": scale},
         "seed": int(seed),
-        "render": {"spp": int(spp), "integrator": "path", "hide_emitters": True, "rfilter": "box",
+        "render": {"spp": int(spp), "sampler": rs.sampler, "integrator": "path", "hide_emitters": True, "rfilter": "box",
                    "geometry_maps": "one ray through each pixel centre; back = reversed ray from beyond "
                                     "the bounding sphere (inverted z-buffer)"},
         "background": {layer.name: layer.background for layer in schema.LAYERS},

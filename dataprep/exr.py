@@ -1,6 +1,7 @@
 """EXR read/write for one example, driven by :mod:`dataprep.schema` (numpy + OpenEXR only)."""
 from __future__ import annotations
 
+import contextlib
 import io
 from pathlib import Path
 
@@ -18,6 +19,26 @@ SCHEMA_ATTRIBUTE = "dataprep_schema"
 
 class ExrError(ValueError):
     """An EXR that does not hold a valid example; the message names the source and the reason."""
+
+
+@contextlib.contextmanager
+def exr_threads(count: int):
+    """Within the block, OpenEXR compresses an image's line blocks on ``count`` threads (0: on
+    the caller's); the previous count is restored after it.
+
+    The bytes do not depend on the count (blocks are compressed independently and written in
+    order; tests/test_exr.py checks it); a render worker gives it the cores its renderer has:
+    ZIP encoding of a 512x512 example measured 62 ms on one thread, 37 ms on two. Restoring
+    matters: OpenEXR's pool is process-global, and a process that forks while it holds threads
+    (a torch DataLoader after rendering in the same process) leaves the children's decoders
+    waiting forever for threads that were not copied.
+    """
+    before = OpenEXR.global_thread_count()
+    OpenEXR.set_global_thread_count(count)
+    try:
+        yield
+    finally:
+        OpenEXR.set_global_thread_count(before)
 
 
 def encode_example(layers: dict[str, np.ndarray], compression: str = "zip") -> bytes:
@@ -50,8 +71,13 @@ def write_example(path: Path, layers: dict[str, np.ndarray], compression: str = 
     Path(path).write_bytes(encode_example(layers, compression))
 
 
-def decode_example(data: bytes, source: str = "<bytes>") -> dict[str, np.ndarray]:
-    """EXR bytes -> {layer name: (H, W, C) float32}; every schema layer present must be complete."""
+def decode_example(data: bytes, source: str = "<bytes>", *, planar: bool = False) -> dict[str, np.ndarray]:
+    """EXR bytes -> {layer name: (H, W, C) float32}; every schema layer present must be complete.
+
+    ``planar=True`` gives each layer as (C, H, W) in its stored precision (float16 or float32)
+    instead: the channels as OpenEXR decodes them, without the interleaving copy and the float32
+    conversion (the model's loader converts on its own, channel-first; docs/performance.md).
+    """
     try:
         with OpenEXR.File(io.BytesIO(data), separate_channels=True) as exr:
             header = exr.header()
@@ -69,7 +95,10 @@ def decode_example(data: bytes, source: str = "<bytes>") -> dict[str, np.ndarray
         if len(present) != len(layer.exr_names):
             missing = sorted(set(layer.exr_names) - set(present))
             raise ExrError(f"{source}: layer {name!r} is missing channels {missing}")
-        layers[name] = np.stack([channels[n].astype(np.float32) for n in layer.exr_names], axis=-1)
+        if planar:
+            layers[name] = np.stack([channels[n] for n in layer.exr_names], axis=0)
+        else:
+            layers[name] = np.stack([channels[n].astype(np.float32) for n in layer.exr_names], axis=-1)
     if not layers:
         raise ExrError(f"{source}: no channel of the dataprep schema found ({sorted(channels)[:8]})")
     return layers

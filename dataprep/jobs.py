@@ -17,6 +17,7 @@ from pathlib import Path
 
 from .points import PointSettings
 from .schema import LOSSLESS_COMPRESSIONS
+from .shade import DEFAULT_SAMPLER, SAMPLERS, check_sampler
 
 
 class JobError(ValueError):
@@ -45,8 +46,13 @@ class CameraSpec:
 
 @dataclass(frozen=True)
 class RenderSpec:
-    spp: int = 64                    # samples per pixel of the shaded RGB
+    spp: int = 64                    # samples per pixel of the shaded RGB (a full grid with multijitter)
     max_depth: int = 8               # path length limit of the path tracer
+    sampler: str = DEFAULT_SAMPLER   # "multijitter" (stratified) or "independent" (dataprep.shade)
+
+    def validate(self) -> "RenderSpec":
+        check_sampler(self.sampler, self.spp)
+        return self
 
 
 @dataclass(frozen=True)
@@ -98,6 +104,7 @@ CHOICES = {
     ("lighting", "hdri"): ("random", "cycle"),
     ("lighting", "rotation"): ("random", "fixed"),
     ("output", "compression"): LOSSLESS_COMPRESSIONS,
+    ("render", "sampler"): SAMPLERS,
 }
 POSITIVE = {("image", "resolution"), ("camera", "views_per_scan"), ("render", "spp"), ("render", "max_depth"),
             ("camera", "margin"), ("output", "examples_per_shard")}

@@ -26,7 +26,7 @@ Conventions:
   (``scene.build_mesh``); vertex colours are interpolated with the barycentrics, as Mitsuba's
   ``mesh_attribute`` does. A texture wins over vertex colours when a scan has both, as in the
   scene builder.
-- Inside labels use the generalised winding number (``igl.fast_winding_number``, Barill et al.
+- Inside labels use the generalised winding number (libigl's fast winding number, Barill et al.
   2018): inside where w > 0.5. It degrades gracefully on holes and open boundaries (w varies
   smoothly across a hole instead of flipping whole rays as ray parity does) and on overlapping
   closed parts that were concatenated rather than unioned (w >= 1 in the overlap, still inside).
@@ -217,6 +217,78 @@ class _Surface:
         return np.where(length > 1e-8, n / np.maximum(length, 1e-300), self.face_unit[face])
 
 
+class PointSampler:
+    """The point samples of one scan for any camera and seed, with everything that depends only
+    on the scan built once: face areas, shading normals and libigl's search trees (an AABB tree
+    for nearest surface points, a BVH for winding numbers). A render worker keeps one per scan;
+    rebuilding the trees for every view cost ~35 ms of ~200 ms per example on a 31k-face scan
+    (docs/performance.md). Results are bit-identical to building them per call.
+    """
+
+    def __init__(self, scan: Scan, normals: np.ndarray | None = None):
+        import igl
+
+        if not scan.has_albedo:
+            raise ValueError(f"scan {scan.scan_id} has no albedo (neither texture + uv nor vertex colours)")
+        self.scan = scan
+        self.surface = _Surface.of(scan)
+        if normals is not None:
+            normals = np.asarray(normals, np.float64)
+            if normals.shape != self.surface.vertices.shape:
+                raise ValueError(f"normals have shape {normals.shape}, expected {self.surface.vertices.shape}")
+            self.surface.normals = normals
+        self.nearest = igl.AABB()
+        self.nearest.init(self.surface.vertices, self.surface.faces)
+        self.winding = igl.FastWindingNumberBVH()
+        self.winding.init(self.surface.vertices, self.surface.faces)
+
+    def sample(self, camera: Camera, settings: PointSettings, seed: int) -> dict[str, np.ndarray]:
+        """The point samples of one example (see ``POINT_ARRAYS``), in ``camera``'s frame."""
+        settings.validate()
+        scan, surface = self.scan, self.surface
+        sigmas = tuple(settings.sigmas_m)
+        rng_surface, rng_uniform, *rng_sigmas = np.random.default_rng(seed).spawn(2 + len(sigmas))
+
+        face, bary, surface_xyz = surface.sample(rng_surface, settings.surface)
+        surface_normal = surface.shading_normal(face, bary)
+        surface_albedo = _albedo(scan, face, bary)
+
+        near, kinds = [], []
+        for k, (rng, sigma) in enumerate(zip(rng_sigmas, sigmas)):
+            rng_base, rng_offset = rng.spawn(2)
+            _, _, base = surface.sample(rng_base, settings.near_per_sigma)
+            near.append(base + rng_offset.normal(0.0, sigma, size=base.shape))
+            kinds.append(np.full(settings.near_per_sigma, k, np.uint8))
+        lo = surface.vertices.min(axis=0) - settings.bbox_padding_m
+        hi = surface.vertices.max(axis=0) + settings.bbox_padding_m
+        near.append(lo + rng_uniform.random((settings.uniform, 3)) * (hi - lo))
+        kinds.append(np.full(settings.uniform, len(sigmas), np.uint8))
+        near_xyz = np.ascontiguousarray(np.concatenate(near, axis=0))
+        near_kind = np.concatenate(kinds)
+
+        if len(near_xyz):
+            near_inside = (self.winding.winding_number(near_xyz) > 0.5).astype(np.uint8)
+            _, near_face, closest = self.nearest.squared_distance(surface.vertices, surface.faces, near_xyz)
+            near_face = np.asarray(near_face, np.int64).ravel()
+            near_bary = _barycentric(np.asarray(closest, np.float64), surface.vertices[surface.faces[near_face]])
+            near_albedo = _albedo(scan, near_face, near_bary)
+        else:
+            near_inside = np.zeros(0, np.uint8)
+            near_albedo = np.zeros((0, 3))
+
+        rotation = np.asarray(camera.cam_to_world, np.float64)[:3, :3]
+        f32 = lambda a: np.ascontiguousarray(a, np.float32).reshape(-1, 3)  # noqa: E731
+        return {
+            "surface_xyz": f32(camera.world_to_camera(surface_xyz)),
+            "surface_normal": f32(surface_normal @ rotation),
+            "surface_albedo": f32(surface_albedo),
+            "near_xyz": f32(camera.world_to_camera(near_xyz)),
+            "near_inside": near_inside,
+            "near_albedo": f32(near_albedo),
+            "near_kind": near_kind,
+        }
+
+
 def sample_points(scan: Scan, camera: Camera, settings: PointSettings, seed: int, *,
                   normals: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The point samples of one example (see ``POINT_ARRAYS``), in ``camera``'s frame.
@@ -224,58 +296,8 @@ def sample_points(scan: Scan, camera: Camera, settings: PointSettings, seed: int
     Deterministic in (scan, camera, settings, seed): all randomness comes from
     ``np.random.default_rng(seed)``. ``normals`` may pass in
     ``scene.vertex_normals(scan.vertices, scan.faces)`` already computed for the scene (about a
-    third of the time on a 100k-face scan); it must be exactly that array.
+    third of the time on a 100k-face scan); it must be exactly that array. For many views of one
+    scan, keep a :class:`PointSampler` instead.
     """
-    import igl
-
     settings.validate()
-    if not scan.has_albedo:
-        raise ValueError(f"scan {scan.scan_id} has no albedo (neither texture + uv nor vertex colours)")
-    surface = _Surface.of(scan)
-    if normals is not None:
-        normals = np.asarray(normals, np.float64)
-        if normals.shape != surface.vertices.shape:
-            raise ValueError(f"normals have shape {normals.shape}, expected {surface.vertices.shape}")
-        surface.normals = normals
-    sigmas = tuple(settings.sigmas_m)
-    rng_surface, rng_uniform, *rng_sigmas = np.random.default_rng(seed).spawn(2 + len(sigmas))
-
-    face, bary, surface_xyz = surface.sample(rng_surface, settings.surface)
-    surface_normal = surface.shading_normal(face, bary)
-    surface_albedo = _albedo(scan, face, bary)
-
-    near, kinds = [], []
-    for k, (rng, sigma) in enumerate(zip(rng_sigmas, sigmas)):
-        rng_base, rng_offset = rng.spawn(2)
-        _, _, base = surface.sample(rng_base, settings.near_per_sigma)
-        near.append(base + rng_offset.normal(0.0, sigma, size=base.shape))
-        kinds.append(np.full(settings.near_per_sigma, k, np.uint8))
-    lo = surface.vertices.min(axis=0) - settings.bbox_padding_m
-    hi = surface.vertices.max(axis=0) + settings.bbox_padding_m
-    near.append(lo + rng_uniform.random((settings.uniform, 3)) * (hi - lo))
-    kinds.append(np.full(settings.uniform, len(sigmas), np.uint8))
-    near_xyz = np.ascontiguousarray(np.concatenate(near, axis=0))
-    near_kind = np.concatenate(kinds)
-
-    if len(near_xyz):
-        winding = igl.fast_winding_number(surface.vertices, surface.faces, near_xyz)
-        near_inside = (winding > 0.5).astype(np.uint8)
-        _, near_face, closest = igl.point_mesh_squared_distance(near_xyz, surface.vertices, surface.faces)
-        near_face = np.asarray(near_face, np.int64).ravel()
-        near_bary = _barycentric(np.asarray(closest, np.float64), surface.vertices[surface.faces[near_face]])
-        near_albedo = _albedo(scan, near_face, near_bary)
-    else:
-        near_inside = np.zeros(0, np.uint8)
-        near_albedo = np.zeros((0, 3))
-
-    rotation = np.asarray(camera.cam_to_world, np.float64)[:3, :3]
-    f32 = lambda a: np.ascontiguousarray(a, np.float32).reshape(-1, 3)  # noqa: E731
-    return {
-        "surface_xyz": f32(camera.world_to_camera(surface_xyz)),
-        "surface_normal": f32(surface_normal @ rotation),
-        "surface_albedo": f32(surface_albedo),
-        "near_xyz": f32(camera.world_to_camera(near_xyz)),
-        "near_inside": near_inside,
-        "near_albedo": f32(near_albedo),
-        "near_kind": near_kind,
-    }
+    return PointSampler(scan, normals).sample(camera, settings, seed)

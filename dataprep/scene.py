@@ -119,6 +119,7 @@ class RenderScene:
     radius: float
     has_environment: bool
     environment_id: str | None = None
+    sampler: str = "independent"  # the shaded RGB's Mitsuba sampler (dataprep.shade.SAMPLERS)
     environment_rotation_deg: float = 0.0
     environment_scale: float = 1.0
 
@@ -177,13 +178,19 @@ class RenderScene:
 
 
 def build_scene(scan: Scan, camera: Camera, environment: Environment | None = None, *,
-                max_depth: int = 8, constant_radiance: float | None = None) -> RenderScene:
-    """One scan, one camera model/resolution, and either an HDRI or a constant environment."""
+                max_depth: int = 8, constant_radiance: float | None = None, sampler: str | None = None) -> RenderScene:
+    """One scan, one camera model/resolution, and either an HDRI or a constant environment;
+    ``sampler`` is the shaded RGB's (dataprep.shade.SAMPLERS; default DEFAULT_SAMPLER)."""
+    from .shade import DEFAULT_SAMPLER, SAMPLERS
+
+    sampler = sampler or DEFAULT_SAMPLER
+    if sampler not in SAMPLERS:
+        raise ValueError(f"sampler {sampler!r} is not one of {', '.join(SAMPLERS)}")
     mi = mitsuba()
     film = {"type": "hdrfilm", "width": camera.width, "height": camera.height, "pixel_format": "rgba",
             # Box filter: each sample lands in its own pixel only, so alpha is the covered fraction.
             "rfilter": {"type": "box"}}
-    sensor = {"type": camera.model, "film": film, "sampler": {"type": "independent"}}
+    sensor = {"type": camera.model, "film": film, "sampler": {"type": sampler}}
     if camera.model == "perspective":
         sensor["fov_axis"] = "x"
         sensor["fov"] = 45.0  # replaced by set_camera
@@ -197,7 +204,7 @@ def build_scene(scan: Scan, camera: Camera, environment: Environment | None = No
     centre, radius = bounding_sphere(np.asarray(scan.vertices, np.float64))
     rs = RenderScene(mi.load_dict(scene), None, camera.model, camera.width, camera.height, centre, radius,
                      has_environment=environment is not None,
-                     environment_id=environment.hdri_id if environment is not None else None)
+                     environment_id=environment.hdri_id if environment is not None else None, sampler=sampler)
     rs.params = mi.traverse(rs.mi_scene)
     rs.set_camera(camera)
     return rs

@@ -152,12 +152,14 @@ def iter_members(path: Path):
 @dataclass
 class Example:
     key: str
-    layers: dict[str, np.ndarray]   # schema layer name -> (H, W, C) float32
+    layers: dict[str, np.ndarray]   # schema layer name -> (H, W, C) float32, or (C, H, W) stored dtype if planar
     meta: dict
     points: dict[str, np.ndarray]
+    planar: bool = False
 
 
-def decode_members(path: Path, key: str, members: dict[str, bytes]) -> Example:
+def decode_members(path: Path, key: str, members: dict[str, bytes], *, planar: bool = False) -> Example:
+    """One example from its members; ``planar``: layers as exr.decode_example(planar=True) gives them."""
     missing = [ext for ext in EXTENSIONS if ext not in members]
     if missing:
         raise ShardError(f"{path}: example {key!r} lacks {missing}")
@@ -167,7 +169,7 @@ def decode_members(path: Path, key: str, members: dict[str, bytes]) -> Example:
         points = decode_npz(members["npz"])
     except (ValueError, OSError, zipfile.BadZipFile) as error:
         raise ShardError(f"{where}: unreadable metadata or points ({error})") from error
-    return Example(key, decode_example(members["exr"], where + ".exr"), meta, points)
+    return Example(key, decode_example(members["exr"], where + ".exr", planar=planar), meta, points, planar)
 
 
 def read_shard(path: Path):

@@ -7,6 +7,8 @@ place), so scene load and kernel compilation are paid once per scan, not per vie
 """
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import json
 import traceback
 from dataclasses import asdict
@@ -17,18 +19,19 @@ from .cameras import framed_camera
 from .canonical import canonicalise
 from .clean import clean_scan
 from .example import Lighting, render_example
-from .exr import encode_example
+from .exr import encode_example, exr_threads
 from .hdri import Environment, load_environment
 from .jobs import JobSpec
 from .plan import ExampleTask, ShardTask
-from .points import sample_points
+from .points import PointSampler
 from .scan import ScanError
 from .scans import ScanSource, load_scan
 from .scene import bounding_sphere, build_scene, vertex_normals
 from .timing import Timings
+from .variant import mitsuba
 
 RECORDS_DIR = "records"
-STAGES = {"load": ("load",), "rgb": ("shaded_rgb",), "geometry": ("front_maps", "back_maps"),
+STAGES = {"load": ("load",), "rgb": ("shaded_rgb",), "geometry": ("geometry_maps",),
           "points": ("points",), "write": ("encode", "write")}
 
 
@@ -102,59 +105,104 @@ def _relative(path, root) -> str:
         return str(path)
 
 
+# Examples rendered but not yet sampled and encoded: each holds its layers (~20 MB at 512x512),
+# so this bounds the memory the overlap costs while keeping the finishing thread busy.
+MAX_UNFINISHED = 2
+
+
 def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource], hdris: dict[str, Path],
                  scans_root: Path, hdri_root: Path | None, out: Path, plan_fingerprint: str) -> dict:
-    """Render, write and record one shard; returns its record (also written to records/)."""
+    """Render, write and record one shard; returns its record (also written to records/).
+
+    Rendering (Mitsuba: geometry maps and the shaded RGB) runs on this thread; each rendered
+    example's point samples and encoding (numpy, libigl, zlib, OpenEXR: all release the GIL) run
+    on one finishing thread meanwhile, so that on a CPU they fill the render's serial gaps and on
+    a GPU they overlap it entirely (docs/performance.md). Results do not depend on the overlap:
+    every example is a pure function of its task, and examples and failures are collected in task
+    order.
+    """
     out = Path(out)
     (out / RECORDS_DIR).mkdir(parents=True, exist_ok=True)
     shards.remove_partials(out, shard.name)
     timings, members, failures, checksums = Timings(), {}, [], {}
     cache = _HdriCache(hdris)
-    for scan_id in shard.scan_ids:
-        source = sources[scan_id]
-        tasks = [t for t in shard.examples if t.scan_id == scan_id]
-        try:
-            scan = timings.measure("load", _prepare, job, source)
-            checksums[scan_id] = _input_checksums(source, scans_root)
-        except Exception as error:  # noqa: BLE001 - any failure of one scan is recorded, not fatal
-            failures.append(_failure(source, source.mesh or source.folder, error, [t.key for t in tasks]))
-            continue
-        centre, radius = bounding_sphere(scan.vertices)
-        normals = vertex_normals(scan.vertices, scan.faces)  # once per scan, for every view's points
-        scene = None
-        for task in tasks:
+    job_fingerprint = job.fingerprint()
+    unfinished = collections.deque()  # (task, source, Future) in task order
+
+    def collect(keep: int) -> None:
+        while len(unfinished) > keep:
+            task, source, future = unfinished.popleft()
             try:
-                environment = cache.get(task.hdri_id)
-                camera = _camera(job, centre, radius, task)
-                if scene is None:
-                    scene = timings.measure("load", build_scene, scan, camera, environment,
-                                            max_depth=job.render.max_depth,
-                                            constant_radiance=None if environment else 1.0)
-                if environment is not None:
-                    scene.set_environment_map(environment)
-                layers, meta = render_example(scene, scan, environment, camera,
-                                              Lighting(task.rotation_deg, task.ev), spp=job.render.spp,
-                                              seed=task.seed & 0xFFFFFFFF, example_id=task.key, timings=timings)
-                points = timings.measure("points", sample_points, scan, camera, job.points, task.seed,
-                                        normals=normals)
-                meta["seed"] = task.seed
-                meta["view"] = asdict(task)
-                meta["job_fingerprint"] = job.fingerprint()
-                meta["scan"]["source"] = _relative(scan.source, scans_root)
-                if meta["hdri"] is not None and hdri_root is not None:
-                    meta["hdri"]["source"] = _relative(meta["hdri"]["source"], hdri_root)
-                members[task.key] = timings.measure("encode", _encode, layers, meta, points, job.output.compression)
+                members[task.key] = future.result()
             except Exception as error:  # noqa: BLE001
                 where = error.path if isinstance(error, ScanError) else source.mesh  # the HDRI or the scan
                 failures.append(_failure(source, where, error, [task.key]))
+
+    with exr_threads(_render_threads()), \
+            concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="finish") as finisher:
+        for scan_id in shard.scan_ids:
+            source = sources[scan_id]
+            tasks = [t for t in shard.examples if t.scan_id == scan_id]
+            try:
+                scan = timings.measure("load", _prepare, job, source)
+                checksums[scan_id] = _input_checksums(source, scans_root)
+                # Once per scan, for the scene and every view's points alike.
+                normals = timings.measure("load", vertex_normals, scan.vertices, scan.faces)
+            except Exception as error:  # noqa: BLE001 - any failure of one scan is recorded, not fatal
+                collect(0)  # keeps failures in task order
+                failures.append(_failure(source, source.mesh or source.folder, error, [t.key for t in tasks]))
+                continue
+            centre, radius = bounding_sphere(scan.vertices)
+            sampler = finisher.submit(timings.measure, "points", PointSampler, scan, normals)
+            scene = None
+            for task in tasks:
+                try:
+                    environment = cache.get(task.hdri_id)
+                    camera = _camera(job, centre, radius, task)
+                    if scene is None:
+                        scene = timings.measure("load", build_scene, scan, camera, environment,
+                                                max_depth=job.render.max_depth, sampler=job.render.sampler,
+                                                constant_radiance=None if environment else 1.0)
+                    if environment is not None:
+                        scene.set_environment_map(environment)
+                    layers, meta = render_example(scene, scan, environment, camera,
+                                                  Lighting(task.rotation_deg, task.ev), spp=job.render.spp,
+                                                  seed=task.seed & 0xFFFFFFFF, example_id=task.key, timings=timings)
+                    meta["seed"] = task.seed
+                    meta["view"] = asdict(task)
+                    meta["job_fingerprint"] = job_fingerprint
+                    meta["scan"]["source"] = _relative(scan.source, scans_root)
+                    if meta["hdri"] is not None and hdri_root is not None:
+                        meta["hdri"]["source"] = _relative(meta["hdri"]["source"], hdri_root)
+                    future = finisher.submit(_finish, sampler, camera, task.seed, layers, meta, job, timings)
+                except Exception as error:  # noqa: BLE001
+                    future = concurrent.futures.Future()
+                    future.set_exception(error)
+                unfinished.append((task, source, future))
+                collect(MAX_UNFINISHED)
+        collect(0)
     tar = out / shard.name
     sha, size = timings.measure("write", shards.write_shard, tar, members)
     record = {"shard": shard.name, "index": shard.index, "plan_fingerprint": plan_fingerprint,
               "examples": sorted(members), "count": len(members), "sha256": sha, "bytes": size,
               "failures": failures, "inputs": checksums,
-              "seconds": {stage: sum(timings.seconds.get(p, 0.0) for p in passes) for stage, passes in STAGES.items()}}
+              "seconds": {stage: sum(timings.seconds.get(p, 0.0) for p in passes) for stage, passes in STAGES.items()},
+              "passes": dict(timings.seconds)}
     shards.write_json_atomic(record_path(out, shard.name), record)
     return record
+
+
+def _render_threads() -> int:
+    """The CPU threads this worker's renderer was given (executors set it per worker)."""
+    mitsuba()
+    import drjit as dr
+    return max(1, dr.thread_count())
+
+
+def _finish(sampler, camera, seed: int, layers: dict, meta: dict, job: JobSpec, timings: Timings) -> dict[str, bytes]:
+    """On the finishing thread: one example's point samples and its encoded members."""
+    points = timings.measure("points", sampler.result().sample, camera, job.points, seed)
+    return timings.measure("encode", _encode, layers, meta, points, job.output.compression)
 
 
 def _prepare(job: JobSpec, source: ScanSource):

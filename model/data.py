@@ -69,10 +69,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+from torch.utils.data import DataLoader, IterableDataset, default_collate, get_worker_info
 
 from dataprep.exr import ExrError
-from dataprep.schema import observation_set
+from dataprep.schema import OBSERVATION_LAYERS
 from dataprep.shards import ShardError, decode_members, iter_members
 
 from . import normalise
@@ -175,10 +175,15 @@ def _subsample(rng: np.random.Generator, arrays: dict[str, np.ndarray], names, c
 
 def example_tensors(example, *, resolution: int, surface_points: int, near_points: int, seed: int = 0,
                     epoch: int = 0, visit: int = 0, shard="<shard>") -> dict:
-    """One decoded :class:`dataprep.shards.Example` -> the model's tensors (module docstring)."""
+    """One decoded :class:`dataprep.shards.Example` -> the model's tensors (module docstring).
+
+    The example's layers may be as ``decode_members`` gives them ((H, W, C) float32) or planar
+    ((C, H, W), stored precision; what the dataset decodes, to skip two full copies per example).
+    """
     where = f"{shard}: example {example.key!r}"
-    layers = example.layers
-    height, width = layers["mask"].shape[:2]
+    layers = {name: torch.from_numpy(np.ascontiguousarray(a if example.planar else np.moveaxis(a, -1, 0)))
+              for name, a in example.layers.items()}
+    height, width = layers["mask"].shape[1:]
     if (height, width) != (resolution, resolution):
         raise ResolutionError(f"{where} is {width}x{height} pixels, the configured resolution is "
                               f"{resolution}x{resolution} (network.resolution); render the shards at that "
@@ -186,16 +191,16 @@ def example_tensors(example, *, resolution: int, surface_points: int, near_point
     camera = example.meta["camera"]
     cam_to_world = np.asarray(camera["cam_to_world"], np.float64)
     z_ref = normalise.reference_depth(cam_to_world)
-    mask = layers["mask"][..., 0] > 0.5
-    x0 = normalise.normalise_x0(observation_set(layers), mask, z_ref)
-    image = normalise.tone_map(layers["rgb"][..., :3])
-    image[~mask] = -1.0
+    mask = layers["mask"][0] > 0.5
+    x0 = torch.cat([layers[layer.name].float() for layer in OBSERVATION_LAYERS])
+    x0 = normalise.normalise_x0(x0, mask, z_ref, channel_axis=0)
+    image = normalise.tone_map(layers["rgb"][:3]).masked_fill_(~mask, -1.0)
     rng = np.random.default_rng([seed, epoch, visit, *_key_seed(example.key)])
     points = example.points
     out = {
-        "x0": torch.from_numpy(np.ascontiguousarray(x0.transpose(2, 0, 1))),
-        "mask": torch.from_numpy(mask[None].astype(np.float32)),
-        "image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))),
+        "x0": x0,
+        "mask": mask[None].float(),
+        "image": image,
         "K": torch.tensor(np.asarray(camera["K"], np.float32)),
         "z_ref": torch.tensor(z_ref, dtype=torch.float32),
     }
@@ -324,7 +329,7 @@ class ShardDataset(IterableDataset):
             if self.resample:
                 visits[key] = visit + 1
             try:
-                example = decode_members(shard, key, members)
+                example = decode_members(shard, key, members, planar=True)
                 out = example_tensors(example, resolution=self.resolution, surface_points=self.surface_points,
                                       near_points=self.near_points, seed=self.seed, epoch=self.epoch,
                                       visit=visit, shard=shard)
@@ -341,10 +346,12 @@ class ShardDataset(IterableDataset):
 # ------------------------------------------------------------------------------------ loader
 
 def collate(examples: list[dict]) -> dict:
-    """Stack every tensor field along a new batch dimension; ``key`` becomes a list of str."""
-    batch = {name: torch.stack([e[name] for e in examples]) for name in examples[0] if name != "key"}
-    batch["key"] = [e["key"] for e in examples]
-    return batch
+    """Stack every tensor field along a new batch dimension; ``key`` becomes a list of str.
+
+    torch's default_collate does exactly that, and in a worker process it stacks straight into
+    shared memory, saving the copy a plain torch.stack would need to reach the trainer (~15 MB
+    per 512x512 example)."""
+    return default_collate(examples)
 
 
 def make_loader(shards, cfg, rank: int = 0, world_size: int = 1, epoch: int = 0, *, resample: bool = False,

@@ -41,15 +41,34 @@ def reference_depth(cam_to_world: np.ndarray) -> float:
     return float((-centre) @ rotation[:, 2])
 
 
-def normalise_x0(x0: np.ndarray, mask: np.ndarray, z_ref: float) -> np.ndarray:
-    """(H, W, 14) stored values -> (H, W, 14) in [-1, 1], background = BACKGROUND."""
-    out = np.array(x0, dtype=np.float32, copy=True)
+def _per_channel(z_ref: float) -> tuple[np.ndarray, np.ndarray]:
+    """normalise_x0's map as one affine per channel: x -> x * scale + offset (then clipped)."""
+    scale, offset = np.ones(14, np.float32), np.zeros(14, np.float32)
     for s in ALBEDO:
-        out[..., s] = 2.0 * out[..., s] - 1.0
+        scale[s], offset[s] = 2.0, -1.0
     for s in DEPTHS:
-        out[..., s] = np.clip((out[..., s] - z_ref) / DEPTH_HALF_RANGE_M, -1.0, 1.0)
-    out = np.clip(out, -1.0, 1.0)
-    out[~(np.asarray(mask) > 0)] = BACKGROUND
+        scale[s], offset[s] = 1.0 / DEPTH_HALF_RANGE_M, -z_ref / DEPTH_HALF_RANGE_M
+    return scale, offset
+
+
+def normalise_x0(x0, mask, z_ref: float, channel_axis: int = -1):
+    """Stored values -> [-1, 1], background = BACKGROUND; numpy (H, W, 14) by default, or a torch
+    tensor, channels along ``channel_axis`` (the loader: (14, H, W), axis 0). ``mask`` has the
+    shape of x0 without the channel axis.
+
+    One affine per channel (``_per_channel``): 2 a - 1, n, (z - z_ref) / DEPTH_HALF_RANGE_M, then
+    clipped. With a half range of 1 m every product is exact, so both layouts give identical values.
+    """
+    scale, offset = _per_channel(z_ref)
+    shape = [1] * np.ndim(x0)
+    shape[channel_axis] = 14
+    if isinstance(x0, torch.Tensor):
+        scale, offset = torch.from_numpy(scale).view(shape), torch.from_numpy(offset).view(shape)
+        out = torch.addcmul(offset, x0.float(), scale).clamp_(-1.0, 1.0)
+        background = ~(torch.as_tensor(mask) > 0).unsqueeze(channel_axis)
+        return out.masked_fill_(background, BACKGROUND)
+    out = np.clip(np.asarray(x0, np.float32) * scale.reshape(shape) + offset.reshape(shape), -1.0, 1.0)
+    out[np.broadcast_to(~np.expand_dims(np.asarray(mask) > 0, channel_axis), out.shape)] = BACKGROUND
     return out
 
 
@@ -67,8 +86,13 @@ def depth_to_normalised(z, z_ref):
     return (z - z_ref) / DEPTH_HALF_RANGE_M
 
 
-def tone_map(radiance: np.ndarray, exposure: float = 1.0) -> np.ndarray:
-    """Linear HDR RGB (H, W, 3) -> conditioning image in [-1, 1] (sRGB-encoded, clipped)."""
+def tone_map(radiance, exposure: float = 1.0):
+    """Linear HDR RGB -> conditioning image in [-1, 1] (sRGB-encoded, clipped), float32; numpy or
+    torch, any layout (element-wise). Computed in float64 so that both give the same float32 bits."""
+    if isinstance(radiance, torch.Tensor):
+        c = (radiance.double() * exposure).clamp(0.0, 1.0)
+        srgb = torch.where(c <= 0.0031308, c * 12.92, 1.055 * c ** (1 / 2.4) - 0.055)
+        return (2.0 * srgb - 1.0).float()
     c = np.clip(np.asarray(radiance, np.float64) * exposure, 0.0, 1.0)
     srgb = np.where(c <= 0.0031308, c * 12.92, 1.055 * c ** (1 / 2.4) - 0.055)
     return (2.0 * srgb - 1.0).astype(np.float32)

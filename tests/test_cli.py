@@ -76,7 +76,7 @@ def test_view_writes_exr_json_png_per_view_and_reports_timings(views):
     assert sorted(p.name for p in out.iterdir()) == expected
     report = json.loads(stdout)
     assert report["out"] == str(out) and report["views"] == 2
-    assert {"scene_load", "front_maps", "back_maps", "shaded_rgb", "exr_write"} <= set(report["seconds_per_call"])
+    assert {"scene_load", "geometry_maps", "shaded_rgb", "exr_write"} <= set(report["seconds_per_call"])
     assert all(seconds >= 0 for seconds in report["seconds_per_call"].values())
 
 

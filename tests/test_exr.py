@@ -7,7 +7,7 @@ import OpenEXR
 import pytest
 
 from dataprep import schema
-from dataprep.exr import ExrError, decode_example, encode_example, read_example, write_example
+from dataprep.exr import ExrError, decode_example, encode_example, exr_threads, read_example, write_example
 
 
 def _layers(h=6, w=5, seed=0):
@@ -27,6 +27,22 @@ def test_round_trip_keeps_values_to_the_stored_precision():
     np.testing.assert_array_equal(x0[..., 0:3], decoded["albedo_front"])
     np.testing.assert_array_equal(x0[..., 12], decoded["depth_front"][..., 0])
     np.testing.assert_array_equal(x0[..., 13], decoded["depth_back"][..., 0])
+
+
+@pytest.mark.parametrize("compression", ["zip", "piz"])
+def test_bytes_do_not_depend_on_the_number_of_encoding_threads(compression):
+    # A 512-row image spans many line blocks (16 rows per ZIP block, 32 per PIZ block), so
+    # several threads really compress it in parallel.
+    layers = _layers(h=512, w=64, seed=3)
+    before = OpenEXR.global_thread_count()
+    encoded = []
+    for threads in (0, 1, 2, 4):
+        with exr_threads(threads):
+            assert OpenEXR.global_thread_count() == threads
+            encoded.append(encode_example(layers, compression))
+        assert OpenEXR.global_thread_count() == before  # restored: forked children must not inherit a pool
+    assert all(e == encoded[0] for e in encoded[1:])
+    assert decode_example(encoded[0])["depth_back"].shape == (512, 64, 1)
 
 
 def test_file_has_the_documented_channel_names_types_and_compression(tmp_path):

@@ -51,9 +51,18 @@ def test_missing_job_file(tmp_path):
         load_job(tmp_path / "nope.toml")
 
 
+def test_multijitter_needs_a_full_grid_of_samples_the_independent_sampler_does_not():
+    # Mitsuba's multijitter would silently render 72 samples for spp = 65 while the metadata says 65.
+    with pytest.raises(JobError, match=r"\[render\].*spp = 65.*would take 72 samples; use 64 or 72"):
+        load_job_text("[render]\nspp = 65\n")
+    assert load_job_text("[render]\nspp = 65\nsampler = \"independent\"\n").render.spp == 65
+    with pytest.raises(JobError, match=r"\[render\] sampler.*'sobol' is not one of multijitter, independent"):
+        load_job_text("[render]\nsampler = \"sobol\"\n")
+
+
 def test_fingerprint_changes_with_any_field():
     base = JobSpec()
-    changed = load_job_text("[render]\nspp = 65\n")
+    changed = load_job_text("[render]\nspp = 81\n")
     assert base.fingerprint() != changed.fingerprint()
     assert base.fingerprint() == JobSpec().fingerprint()
 

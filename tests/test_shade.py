@@ -8,7 +8,7 @@ from dataprep.cameras import look_at, orbit_pose, orthographic, perspective
 from dataprep.hdri import load_environment
 from dataprep.observe import observe
 from dataprep.scene import build_scene
-from dataprep.shade import shade
+from dataprep.shade import multijitter_count, shade
 
 
 def _constant_hdri(path, value):
@@ -103,3 +103,46 @@ def test_swapping_the_hdri_equals_building_the_scene_with_it():
     for rs in (direct, swapped):
         rs.set_environment(rotation_deg=40.0, scale=maps[1].normalisation)
     np.testing.assert_array_equal(shade(direct, camera, 8, seed=4), shade(swapped, camera, 8, seed=4))
+
+
+def test_multijitter_is_unbiased_and_less_noisy_than_independent(tmp_path):
+    # Sphere under a sky twice as bright above as below: unlike the furnace, the integrand varies,
+    # so the sampler's stratification shows. Noise = RMS of two renders' difference / sqrt(2).
+    sky = np.ones((32, 64, 3), np.float32)
+    sky[:16] = 2.0
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, {"RGB": sky}) as f:
+        f.write(str(tmp_path / "sky.exr"))
+    environment = load_environment(tmp_path / "sky.exr")
+    camera = perspective(48, 48, 30.0, orbit_pose(15, 10, 3.0))
+    stats = {}
+    for sampler in ("independent", "multijitter"):
+        rs = build_scene(coloured_scan(sphere(0.5), 0.5), camera, environment, sampler=sampler)
+        rs.set_environment(rotation_deg=0.0, scale=environment.scale_for(ev=0.0))
+        a, b = (shade(rs, camera, spp=64, seed=s) for s in (1, 2))
+        inside = (a[..., 3] == 1.0) & (b[..., 3] == 1.0)
+        stats[sampler] = (np.sqrt(np.mean((a - b)[inside, :3] ** 2) / 2), a[inside, :3].mean())
+    (noise_iid, mean_iid), (noise_mj, mean_mj) = stats["independent"], stats["multijitter"]
+    assert mean_mj == pytest.approx(mean_iid, rel=0.02)  # same integral
+    # Measured: 0.40-0.44x at 64 spp here over 4 seed pairs (0.51-0.55x at 16, 0.63-0.66x at 8:
+    # stratification gains grow with spp); 0.41x on CesiumMan at 64 spp (docs/performance.md).
+    assert noise_mj < 0.7 * noise_iid, stats
+
+
+def test_multijitter_sample_counts_are_mitsubas():
+    from dataprep.variant import mitsuba
+    mi = mitsuba()
+    sampler = mi.load_dict({"type": "multijitter"})
+    for spp in range(1, 300):
+        fork = sampler.fork()
+        fork.set_sample_count(spp)
+        assert multijitter_count(spp) == fork.sample_count(), spp
+
+
+def test_multijitter_refuses_a_spp_it_would_change():
+    camera = perspective(16, 16, 30.0, orbit_pose(0, 0, 3.0))
+    rs = build_scene(coloured_scan(sphere(0.5), 0.5), camera, None, constant_radiance=1.0)
+    with pytest.raises(ValueError, match=r"spp = 32: Mitsuba's multijitter sampler would take 35 samples; use 30 or 35"):
+        shade(rs, camera, spp=32, seed=0)
+    rs = build_scene(coloured_scan(sphere(0.5), 0.5), camera, None, constant_radiance=1.0, sampler="independent")
+    assert shade(rs, camera, spp=32, seed=0).shape == (16, 16, 4)

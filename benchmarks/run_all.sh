@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Every benchmark of docs/performance.md, one after the other, on an otherwise idle machine:
+#     bash benchmarks/run_all.sh [OUT]          (default OUT = out/bench; ~25 min on 2 cores)
+# Each script prints its tables and "measured vs target" lines (also saved to OUT/<name>.txt) and
+# writes its numbers to OUT/<name>.json. Sets up the project first (scripts/setup.sh) and, for
+# the peer comparison, embreex and Blender (scripts/setup_blender.sh, ~1 GB, its own venv).
+# SKIP_BLENDER=1 leaves Blender out (peers.py then compares with trimesh + embreex only).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:-out/bench}
+mkdir -p "$OUT"
+bash scripts/setup.sh
+.venv/bin/python -m pip install -q --disable-pip-version-check -e '.[bench]' 2>&1 | { grep -v "^WARNING: Location" || true; }
+[ "${SKIP_BLENDER:-0}" = 1 ] || bash scripts/setup_blender.sh
+
+run() {  # run NAME ARGS...: benchmarks/NAME.py ARGS --json OUT/NAME.json, output teed to OUT/NAME.txt
+    local name=$1; shift
+    echo "== benchmarks/$name.py $*"
+    .venv/bin/python "benchmarks/$name.py" "$@" --json "$OUT/$name.json" 2>&1 | tee "$OUT/$name.txt"
+}
+run render_stages
+run render_scaling
+run render_memory
+run peers
+run loader
+run training --keep "$OUT/train"
+run sampling_strategies --checkpoint "$OUT/train/run_2threads/checkpoint.pt" --shards "$OUT/train/dataset" \
+    --key synth_person_v000 --steps 100
+echo "== targets"
+grep -h -i "target" "$OUT"/*.txt
