@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from .scan import ScanError
+from .shade import SAMPLERS
 from .execute import RenderError
 from .exr import ExrError
 from .shards import ShardError
@@ -49,6 +50,8 @@ def _add_view_settings(p: argparse.ArgumentParser) -> None:
                    help="horizontal field of view, degrees")
     p.add_argument("--pitch", type=_open_interval(-90, 90), default=d.pitch_deg, help="camera elevation, degrees")
     p.add_argument("--spp", type=_positive_int, default=d.spp, help="samples per pixel of the shaded RGB")
+    p.add_argument("--sampler", choices=SAMPLERS, default=d.sampler,
+                   help="Mitsuba sampler of the shaded RGB (multijitter needs a full grid of samples: docs/jobs.md)")
     p.add_argument("--seed", type=int, default=d.seed, help="base seed; view k uses seed + k")
     p.add_argument("--max-faces", type=_positive_int, default=None, help="decimate the scan to this many faces")
     p.add_argument("--views", type=_positive_int, default=4, help="number of views, evenly spaced in yaw from 0")
@@ -56,7 +59,8 @@ def _add_view_settings(p: argparse.ArgumentParser) -> None:
 
 def _settings(args) -> ViewSettings:
     return ViewSettings(resolution=args.resolution, camera=args.camera, fov_deg=args.fov,
-                        pitch_deg=args.pitch, spp=args.spp, seed=args.seed, max_faces=args.max_faces)
+                        pitch_deg=args.pitch, spp=args.spp, sampler=args.sampler, seed=args.seed,
+                        max_faces=args.max_faces)
 
 
 def _yaws(n: int) -> list[float]:

@@ -35,7 +35,7 @@ def check_sampler(sampler: str, spp: int) -> None:
         below = next(n for n in range(spp, 0, -1) if multijitter_count(n) == n)
         above = next(n for n in range(spp, 4 * spp + 4) if multijitter_count(n) == n)
         raise ValueError(f"spp = {spp}: Mitsuba's multijitter sampler would take {multijitter_count(spp)} samples; "
-                         f"use {below} or {above} (a full grid), or sampler = \"independent\"")
+                         f"use {below} or {above} (a full grid), or the \"independent\" sampler")
 
 
 def shade(rs: RenderScene, camera: Camera, spp: int, seed: int) -> np.ndarray:

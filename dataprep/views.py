@@ -19,6 +19,7 @@ from .preview import write_contact_sheet
 from .scan import Scan
 from .scans import load_scan, source_for_path
 from .scene import bounding_sphere, build_scene
+from .shade import DEFAULT_SAMPLER, check_sampler
 from .timing import Timings
 
 
@@ -32,6 +33,7 @@ class ViewSettings:
     margin: float = 1.05             # bounding sphere radius x margin fills the narrower image side
     pitch_deg: float = 0.0           # camera elevation
     spp: int = 64                    # samples per pixel of the shaded RGB
+    sampler: str = DEFAULT_SAMPLER   # Mitsuba sampler of the shaded RGB (dataprep.shade.SAMPLERS)
     seed: int = 0                    # base seed; view k uses seed + k
     max_faces: int | None = None     # decimate to this face budget (None: keep all faces)
     target_height: float | None = None  # metres; None keeps the scan's own (metric) height
@@ -60,8 +62,9 @@ def render_views(scan: Scan, environment: Environment | None, out: Path, yaws_de
     _, radius = bounding_sphere(scan.vertices)
     first = camera_for(radius, yaws_deg[0], settings)
     # Without an HDRI the scan is lit by a uniform white environment of radiance 1.
+    check_sampler(settings.sampler, settings.spp)  # before the scene build
     rs = timings.measure("scene_load", build_scene, scan, first, environment,
-                         constant_radiance=None if environment else 1.0)
+                         constant_radiance=None if environment else 1.0, sampler=settings.sampler)
     for k, yaw in enumerate(yaws_deg):
         example_id = f"{scan.scan_id}_v{k:03d}"
         camera = camera_for(radius, yaw, settings)
