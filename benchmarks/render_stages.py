@@ -9,7 +9,8 @@ one scan, one shard, so the numbers are the pipeline's, not a re-implementation'
 scan load + clean + scene build amortised over the scan's views, shaded RGB, geometry maps (mask,
 front and back albedo, normals and depth: one wavefront), point samples and encoding (EXR + npz +
 JSON; both on the finishing thread, overlapped with rendering), the shard write, and the wall
-time. The RGB pass is timed again alone (nothing overlapping it) as the reference of the targets.
+time. The RGB and geometry passes are timed again over the same views, alone (nothing beside
+them), as the references of the targets.
 Targets (docs/performance.md):
 
 - geometry maps + mask <= 3% of the RGB pass at 64 spp;
@@ -32,6 +33,7 @@ from dataprep.scans import discover_scans
 from dataprep.synth import write_synth_person
 from dataprep.hdri import discover_hdris, hdri_id, load_environment
 from dataprep.scene import bounding_sphere, build_scene
+from dataprep.observe import observe
 from dataprep.shade import shade
 from dataprep.worker import _camera, _prepare, render_shard
 
@@ -41,24 +43,28 @@ PASSES = {"load": ("load",), "rgb": ("shaded_rgb",), "geometry": ("geometry_maps
           "points": ("points",), "encode": ("encode",), "write": ("write",)}
 
 
-def rgb_alone(job, source, tasks, hdris: dict, repeats: int = 3) -> float:
-    """Median seconds of the shaded RGB pass alone (nothing overlapping it) for the first views."""
+def passes_alone(job, source, tasks, hdris: dict) -> dict:
+    """Mean seconds of the shaded RGB and of the geometry maps over every view of the shard, each
+    pass alone (nothing beside it): the references of the targets. The first view is rendered once
+    untimed before (kernel compilation)."""
     scan = _prepare(job, source)
     centre, radius = bounding_sphere(scan.vertices)
-    seconds, scene = [], None
-    for task in tasks[:repeats + 1]:
+    rgb, geometry, scene = [], [], None
+    for k, task in enumerate([tasks[0], *tasks]):
         environment = load_environment(hdris[task.hdri_id])
         camera = _camera(job, centre, radius, task)
         if scene is None:
             scene = build_scene(scan, camera, environment, max_depth=job.render.max_depth, sampler=job.render.sampler)
-            shade(scene, camera, job.render.spp, 0)  # compiles the kernel: not timed
-            continue
         scene.set_environment_map(environment)
         scene.set_environment(task.rotation_deg, environment.scale_for(task.ev))
         start = time.perf_counter()
         shade(scene, camera, job.render.spp, task.seed & 0xFFFFFFFF)
-        seconds.append(time.perf_counter() - start)
-    return statistics.median(seconds)
+        middle = time.perf_counter()
+        observe(scene, camera)
+        if k > 0:
+            rgb.append(middle - start)
+            geometry.append(time.perf_counter() - middle)
+    return {"rgb_alone": statistics.mean(rgb), "geometry_alone": statistics.mean(geometry)}
 
 
 def stage_breakdown(job, scan_folder: Path, hdri_folder: Path, views: int) -> dict:
@@ -78,25 +84,25 @@ def stage_breakdown(job, scan_folder: Path, hdri_folder: Path, views: int) -> di
         wall = time.perf_counter() - start
         source = next(iter(sources.values()))
         faces = len(_prepare(job, source).faces)
-        alone = rgb_alone(job, source, shard.examples, hdris)
+        alone = passes_alone(job, source, shard.examples, hdris)
     if record["failures"]:
         raise RuntimeError(f"{scan_folder}: {record['failures'][0]['reason']}")
     n = record["count"]
     per_example = {stage: sum(record["passes"].get(p, 0.0) for p in names) / n for stage, names in PASSES.items()}
     per_example["wall"] = wall / n
-    per_example["rgb_alone"] = alone
+    per_example.update(alone)
     return {"examples": n, "faces": faces, "resolution": job.image.resolution, "spp": job.render.spp,
             "points": job.points.surface + job.points.near, "per_example_s": per_example}
 
 
 def targets(row: dict) -> dict:
     s = row["per_example_s"]
-    return {"geometry_over_rgb": s["geometry"] / s["rgb_alone"],
+    return {"geometry_over_rgb": s["geometry_alone"] / s["rgb_alone"],
             "non_rgb_fraction": 1.0 - s["rgb_alone"] / s["wall"]}
 
 
 def markdown(rows: list[dict]) -> str:
-    stages = list(PASSES) + ["wall", "rgb_alone"]
+    stages = list(PASSES) + ["wall", "rgb_alone", "geometry_alone"]
     lines = ["| job | scan | faces | views | " + " | ".join(stages) + " | geometry / RGB | non-RGB share |",
              "|---" * (len(stages) + 6) + "|"]
     for r in rows:
@@ -105,8 +111,9 @@ def markdown(rows: list[dict]) -> str:
                      + " | ".join(f"{s[k] * 1000:.0f}" for k in stages)
                      + f" | {100 * t['geometry_over_rgb']:.1f}% | {100 * t['non_rgb_fraction']:.1f}% |")
     return "\n".join(lines) + ("\n\n(milliseconds per example; points and encode run on the finishing thread, "
-                               "overlapped with the next view's rendering; rgb is the RGB pass during the run, "
-                               "rgb_alone the same pass with nothing beside it; non-RGB share = 1 - rgb_alone / wall)")
+                               "overlapped with the next view's rendering; rgb and geometry are the passes during the run, "
+                               "*_alone the same passes over the same views with nothing beside them; "
+                               "geometry / RGB = geometry_alone / rgb_alone; non-RGB share = 1 - rgb_alone / wall)")
 
 
 def main() -> None:

@@ -13,10 +13,12 @@ bash scripts/setup.sh
 .venv/bin/python -m pip install -q --disable-pip-version-check -e '.[bench]' 2>&1 | { grep -v "^WARNING: Location" || true; }
 [ "${SKIP_BLENDER:-0}" = 1 ] || bash scripts/setup_blender.sh
 
+failed=""
 run() {  # run NAME ARGS...: benchmarks/NAME.py ARGS --json OUT/NAME.json, output teed to OUT/NAME.txt
     local name=$1; shift
     echo "== benchmarks/$name.py $*"
-    .venv/bin/python "benchmarks/$name.py" "$@" --json "$OUT/$name.json" 2>&1 | tee "$OUT/$name.txt"
+    .venv/bin/python "benchmarks/$name.py" "$@" --json "$OUT/$name.json" 2>&1 | tee "$OUT/$name.txt" \
+        || failed="$failed $name"  # the others still run; the script fails at the end
 }
 run render_stages
 run render_scaling
@@ -27,4 +29,8 @@ run training --keep "$OUT/train"
 run sampling_strategies --checkpoint "$OUT/train/run_2threads/checkpoint.pt" --shards "$OUT/train/dataset" \
     --key synth_person_v000 --steps 100
 echo "== targets"
-grep -h -i "target" "$OUT"/*.txt
+grep -h -i "target" "$OUT"/*.txt || true
+if [ -n "$failed" ]; then
+    echo "run_all: failed:$failed" >&2
+    exit 1
+fi

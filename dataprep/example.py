@@ -53,8 +53,10 @@ def render_example(rs: RenderScene, scan: Scan, environment: Environment | None,
     if environment is not None:
         scale = environment.scale_for(lighting.ev)
         rs.set_environment(lighting.rotation_deg, scale)
-    maps = observe(rs, camera, timings)
+    # RGB first: in a render worker the previous example's points and encoding run beside this one
+    # (dataprep.worker), and they are over before the short geometry pass starts.
     rgba = timings.measure("shaded_rgb", shade, rs, camera, spp, seed)
+    maps = observe(rs, camera, timings)
     layers = {"rgb": rgba, **maps}
     meta = {
         "schema_version": schema.SCHEMA_VERSION,
