@@ -162,3 +162,29 @@ def test_kill_9_mid_job_then_rerun_equals_an_uninterrupted_run(inputs, tmp_path)
     clean = tmp_path / "clean"
     subprocess.run(command + ["--out", str(clean)], check=True, capture_output=True)
     assert _dataset(killed) == _dataset(clean)
+
+
+def test_a_failure_on_the_finishing_thread_fails_only_its_example(inputs, reference, tmp_path, monkeypatch):
+    # Point samples and encoding run beside the rendering (dataprep.worker): an error there must be
+    # recorded against its own example, in task order, and leave the others byte-identical.
+    from dataprep import worker
+    from dataprep.plan import example_seed
+
+    job = parse_job(JOB)
+    doomed = example_seed(job.seed, "bob", 1)
+
+    class FailingSampler(worker.PointSampler):
+        def sample(self, camera, settings, seed):
+            if seed == doomed:
+                raise ValueError("injected point-sampling failure")
+            return super().sample(camera, settings, seed)
+
+    monkeypatch.setattr(worker, "PointSampler", FailingSampler)
+    out = tmp_path / "out"
+    summary = run_job(job, *inputs, out, workers=0, progress=False)
+    [failure] = summary.failures
+    assert failure["examples"] == ["bob_v001"] and "injected point-sampling failure" in failure["reason"]
+    assert failure["scan_id"] == "bob" and summary.examples == 5
+    ours, theirs = _dataset(out), reference
+    changed = [name for name in ours if name != "manifest.json" and ours[name] != theirs[name]]
+    assert len(changed) == 1  # only bob's shard differs (it lacks bob_v001)
