@@ -299,5 +299,4 @@ def sample_points(scan: Scan, camera: Camera, settings: PointSettings, seed: int
     third of the time on a 100k-face scan); it must be exactly that array. For many views of one
     scan, keep a :class:`PointSampler` instead.
     """
-    settings.validate()
-    return PointSampler(scan, normals).sample(camera, settings, seed)
+    return PointSampler(scan, normals).sample(camera, settings, seed)  # sample() validates the settings

@@ -89,13 +89,11 @@ def depth_to_normalised(z, z_ref):
 def tone_map(radiance, exposure: float = 1.0):
     """Linear HDR RGB -> conditioning image in [-1, 1] (sRGB-encoded, clipped), float32; numpy or
     torch, any layout (element-wise). Computed in float64 so that both give the same float32 bits."""
-    if isinstance(radiance, torch.Tensor):
-        c = (radiance.double() * exposure).clamp(0.0, 1.0)
-        srgb = torch.where(c <= 0.0031308, c * 12.92, 1.055 * c ** (1 / 2.4) - 0.055)
-        return (2.0 * srgb - 1.0).float()
-    c = np.clip(np.asarray(radiance, np.float64) * exposure, 0.0, 1.0)
-    srgb = np.where(c <= 0.0031308, c * 12.92, 1.055 * c ** (1 / 2.4) - 0.055)
-    return (2.0 * srgb - 1.0).astype(np.float32)
+    is_torch = isinstance(radiance, torch.Tensor)
+    xp = torch if is_torch else np
+    c = ((radiance.double() if is_torch else np.asarray(radiance, np.float64)) * exposure).clip(0.0, 1.0)
+    out = 2.0 * xp.where(c <= 0.0031308, c * 12.92, 1.055 * c ** (1 / 2.4) - 0.055) - 1.0
+    return out.float() if is_torch else out.astype(np.float32)
 
 
 def photo_to_condition(rgb8: np.ndarray, mask: np.ndarray) -> np.ndarray:
