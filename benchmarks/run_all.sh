@@ -26,6 +26,7 @@ run render_memory
 run peers
 run loader
 run training --keep "$OUT/train"
+run denormals
 run sampling_strategies --checkpoint "$OUT/train/run_2threads/checkpoint.pt" --shards "$OUT/train/dataset" \
     --key synth_person_v000 --steps 100
 echo "== targets"

@@ -70,6 +70,33 @@ def sample_features(feature_map: torch.Tensor, uv: torch.Tensor) -> torch.Tensor
     return out[..., 0].transpose(1, 2)                                           # (B, C, N, 1) -> (B, N, C)
 
 
+class SharpSoftplus(nn.Module):
+    """Softplus(beta) (IDR's beta = 100) that never produces subnormal floats.
+
+    For x below about -0.87, softplus_100(x) = log(1 + e^(100 x)) / 100 is under float32's smallest
+    normal number (1.2e-38), and about a fifth of f's hidden units sit there. Arithmetic on subnormals
+    takes a microcode assist on Intel CPUs: on a
+    2-core Xeon the matrix products and backward passes that read those outputs made a tiny training
+    step 1.5-1.8x slower (benchmarks/denormals.py; docs/ambiguity.md, "What differs between machines").
+    Clamping the input at FLOOR changes the output by less than exp(100 FLOOR) / 100 = 9e-29 and the
+    gradient by less than 9e-27 (the true values there), far below float32's resolution of the sums
+    they feed: the weights after 30 training steps are bit-identical to torch's Softplus(100).
+    (torch's log1p still slows down on arguments below ~1e-13 unless subnormals are flushed; a floor
+    of -0.2 avoids that too and is ~15% faster again, but it drops gradients large enough to change
+    the weights, so every measured result would move.) Written by hand because torch's flush-to-zero
+    (set_flush_denormal) sets the calling thread only, not its OpenMP workers.
+    """
+
+    FLOOR = -0.6     # input clamp (for beta = 100: 100 * FLOOR = -60, exp(-60) = 8.8e-27)
+
+    def __init__(self, beta: float):
+        super().__init__()
+        self.beta = beta
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.softplus(x.clamp(min=self.FLOOR * 100.0 / self.beta), beta=self.beta)
+
+
 class SDFField(nn.Module):
     """f: (normalised point, pixel-aligned feature) -> (SDF d, albedo a in [0, 1]).
 
@@ -93,7 +120,7 @@ class SDFField(nn.Module):
             fan_in = self.in_dim if i == 0 else cfg.f_hidden + (self.in_dim if i == self.skip else 0)
             self.layers.append(nn.Linear(fan_in, cfg.f_hidden))
         self.out = nn.Linear(cfg.f_hidden, 1 + 3)                          # d, albedo logits
-        self.act = nn.Softplus(beta=100)
+        self.act = SharpSoftplus(beta=100)
         self.geometric_init()
 
     @torch.no_grad()

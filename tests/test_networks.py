@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from model.config import NetworkConfig, paper, tiny
-from model.fields import (ConditionedField, PositionalEncoding, SDFField, ShadingNet, count_parameters, project,
-                          sample_features)
+from model.fields import (ConditionedField, PositionalEncoding, SDFField, ShadingNet, SharpSoftplus, count_parameters,
+                          project, sample_features)
 from model.normalise import DEPTH_HALF_RANGE_M
 from model.unet import FeatureNet, GeneratorNet, timestep_embedding
 
@@ -135,6 +135,57 @@ def conditioned(cfg: NetworkConfig = CFG, dtype=torch.float32, z_ref: float = 2.
     r = cfg.resolution
     features = torch.randn(B, cfg.feature_dim, r, r, dtype=dtype, requires_grad=True)
     return f, features, ConditionedField(f, features, camera(r, dtype=dtype), torch.full((B,), z_ref, dtype=dtype))
+
+
+def subnormal_count(x: torch.Tensor) -> int:
+    tiny_normal = torch.finfo(x.dtype).tiny
+    return int(((x != 0) & (x.abs() < tiny_normal)).sum())
+
+
+def test_sharp_softplus_is_softplus_without_subnormals():
+    reference, sharp = torch.nn.Softplus(beta=100), SharpSoftplus(beta=100)
+    x = torch.linspace(-50.0, 5.0, 200_001).requires_grad_(True)
+    y_ref, y = reference(x), sharp(x)
+    (g_ref,) = torch.autograd.grad(y_ref.sum(), x, create_graph=True)
+    (g,) = torch.autograd.grad(y.sum(), x, create_graph=True)
+    (h_ref,) = torch.autograd.grad(g_ref.sum(), x)
+    (h,) = torch.autograd.grad(g.sum(), x)
+    assert subnormal_count(y_ref) > 100 and subnormal_count(g_ref) > 100   # control: the case is exercised
+    assert subnormal_count(y) == subnormal_count(g) == subnormal_count(h) == 0
+    above = x.detach() >= SharpSoftplus.FLOOR
+    for ours, theirs in ((y, y_ref), (g, g_ref), (h, h_ref)):          # the same floats where not clamped
+        assert torch.equal(ours.detach()[above], theirs.detach()[above])
+    # Below the floor: the function moves by less than its value at the floor, the derivatives become 0.
+    floor_value = math.log1p(math.exp(100 * SharpSoftplus.FLOOR)) / 100
+    assert ((y - y_ref).detach()[~above].abs().max() <= floor_value <= 1e-27)
+    assert (g.detach()[~above] == 0).all() and (g_ref.detach()[~above].abs() < 1e-25).all()
+
+
+def test_sdf_field_matches_torch_softplus_field():
+    """f with SharpSoftplus against the same weights with torch's Softplus(100): d, albedo and the
+    gradient the Eikonal and normal losses use agree to float32 rounding, while torch's activation
+    produces subnormal hidden values on the same points (what made f 1.75x slower on an Intel Xeon)."""
+    torch.manual_seed(4)
+    ours = SDFField(CFG)
+    with torch.no_grad():
+        for p in ours.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    theirs = SDFField(CFG)
+    theirs.load_state_dict(ours.state_dict())
+    theirs.act = torch.nn.Softplus(beta=100)
+    p = (torch.rand(B, 4096, 3) * 2 - 1).requires_grad_(True)
+    feature = torch.randn(B, 4096, CFG.feature_dim)
+    results = []
+    for field in (ours, theirs):
+        d, albedo = field(p, feature)
+        (grad,) = torch.autograd.grad(d.sum(), p, create_graph=True)
+        (second,) = torch.autograd.grad(grad.square().sum(), p)
+        results.append((d, albedo, grad, second))
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    with torch.no_grad():
+        first_layer = ours.layers[0](torch.cat([ours.pe(p), feature], dim=-1))      # the same weights in both
+        assert subnormal_count(theirs.act(first_layer)) > 0 and subnormal_count(ours.act(first_layer)) == 0
 
 
 def test_geometric_init_is_a_sphere_in_the_frustum():
