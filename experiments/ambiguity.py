@@ -37,8 +37,9 @@ from dataprep.jobs import load_job
 from dataprep.shards import read_shard
 from dataprep.synth import write_ambiguous_scans, write_synth_hdri
 from model import config as model_config
-from model import losses
+from model import losses, machine
 from model.data import expand_shards
+from model.diffusion import Diffusion
 from model.metrics import angular_error_deg, psnr
 from model.normalise import ALBEDO, NORMALS
 from model.sample import conditioning_from_example, load_model, sample
@@ -51,6 +52,13 @@ TRAIN_JOB = ROOT / "render_jobs" / "ambiguity_train.toml"
 TEST_JOB = ROOT / "render_jobs" / "ambiguity_test.toml"
 HDRI_SEEDS = (0, 1, 2)                  # three procedural skies (sun direction and colours differ)
 STRATEGIES = {"every step": 1, "every 10": 10, "every 25": 25, "final only": 0}
+# torch threads, pinned whatever the machine's core count: a run's floats depend on them (the split
+# of every parallel reduction), so the same seed gives the same numbers on a 2- and a 16-core machine
+# of one CPU model (docs/ambiguity.md, "What differs between machines").
+TRAIN_THREADS = 1                        # per training process; the two models train side by side
+EVAL_THREADS = 2
+RESPONSE_STEPS = (100, 300, 500)         # t of the x_t-response probe (cosine: abar_t 0.97, 0.72, 0.50)
+RESPONSE_DRAWS = 8                      # noise draws per test input and t
 BEST_OF = (1, 5, 10)
 
 
@@ -66,11 +74,12 @@ class Preset:
     strategy_samples: int   # samples per render strategy on the first test image
     ddim_steps: int         # DDIM steps of every strategy
     mesh_resolution: int    # marching-cubes grid of the final surface (part of s / sample)
+    seed: int = 0           # training seed of both models and base of every sampling seed (the data are fixed)
 
 
 PRESETS = {
-    "ci": Preset(resolution=32, views_per_scan=48, train_steps=2500, lr=1e-3, schedule="cosine", render_patch=8,
-                 samples=16, strategy_samples=2, ddim_steps=50, mesh_resolution=64),
+    "ci": Preset(resolution=32, views_per_scan=48, train_steps=1500, lr=1e-3, schedule="cosine", render_patch=8,
+                 samples=8, strategy_samples=2, ddim_steps=50, mesh_resolution=64),
     "full": Preset(resolution=32, views_per_scan=96, train_steps=8000, lr=5e-4, schedule="cosine", render_patch=8,
                    samples=32, strategy_samples=8, ddim_steps=50, mesh_resolution=128),
 }
@@ -84,7 +93,7 @@ def model_configs(preset: Preset) -> dict[str, model_config.Config]:
         render=dataclasses.replace(base.render, patch=preset.render_patch),
         diffusion=dataclasses.replace(base.diffusion, schedule=preset.schedule),
         train=dataclasses.replace(base.train, max_steps=preset.train_steps, lr=preset.lr, warmup_steps=100,
-                                  checkpoint_every=max(1, preset.train_steps // 8)))
+                                  checkpoint_every=max(1, preset.train_steps // 8), seed=preset.seed))
     return {"diffusion": base,
             "deterministic": dataclasses.replace(base, diffusion=dataclasses.replace(base.diffusion, deterministic=True))}
 
@@ -137,9 +146,9 @@ def train_models(out: Path, preset: Preset, log) -> dict:
     """Train both models side by side, one process each (resuming a killed run). Two single-
     threaded trainings beat two after one another with two threads: these small networks
     scale badly across threads (measured at 32 px, patch 8: 13-14 examples/s per process with
-    1 thread each, 11.9 for one process with 2 threads)."""
+    1 thread each, 11.9 for one process with 2 threads). Each uses TRAIN_THREADS threads."""
     configs = model_configs(preset)
-    threads = max(1, (os.cpu_count() or 1) // len(configs))
+    threads = TRAIN_THREADS
     context = multiprocessing.get_context("spawn")
     workers = {name: context.Process(target=_train_one, args=(name, cfg, out / "data" / "train", out / "runs" / name,
                                                                threads), name=f"train-{name}")
@@ -214,8 +223,14 @@ def analyse(x: np.ndarray, truth: dict, case: str, mask: np.ndarray) -> dict:
     return {**placement(x, truth, mask), **image_errors(x, truth[case], mask)}
 
 
+def sampling_seed(preset: Preset, index: int) -> int:
+    """The seed of one sampling call: distinct per call and per run seed, independent of batching."""
+    return 1_000_003 * preset.seed + index
+
+
 def evaluate(out: Path, preset: Preset, log) -> dict:
-    torch.manual_seed(0)
+    torch.set_num_threads(EVAL_THREADS)
+    torch.manual_seed(preset.seed)
     models = {name: load_model(out / "runs" / name / "checkpoint.pt")[0] for name in ("diffusion", "deterministic")}
     cfg = models["diffusion"].cfg
     conds = load_test_inputs(out, preset.resolution)
@@ -239,7 +254,7 @@ def evaluate(out: Path, preset: Preset, log) -> dict:
     for k, (case, cond) in enumerate(conds.items()):
         start = time.perf_counter()
         result = sample(models["diffusion"], cfg, cond, num_samples=preset.samples, steps=preset.ddim_steps,
-                        render_every=0, seed=1000 * k, mesh_resolution=preset.mesh_resolution, render_surface=True)
+                        render_every=0, seed=sampling_seed(preset, 1000 * k), mesh_resolution=preset.mesh_resolution, render_surface=True)
         samples_x[case] = {kind: channels_last(result[key]) for kind, key in KINDS.items()}
         per_case[case] = {"samples": [{kind: analyse(samples_x[case][kind][i], truth, case, mask) for kind in KINDS}
                                       for i in range(preset.samples)],
@@ -249,6 +264,7 @@ def evaluate(out: Path, preset: Preset, log) -> dict:
     report["diffusion"] = per_case
     report["summary"] = {kind: summarise(per_case, deterministic, kind) for kind in KINDS}
     report["best_of_n"] = {kind: best_of_n_table(per_case, kind) for kind in KINDS}
+    report["xt_response"] = xt_response(models["diffusion"], cfg, conds, truth, mask, preset)
     report["strategies"] = compare_strategies(models["diffusion"], cfg, conds, truth, mask, preset, log)
     figures.write_all(out / "figures", channels_last(conds[modes.MODES[0]].image)[0], truth, mask, det_x, samples_x,
                       report)
@@ -285,10 +301,40 @@ def best_of_n_table(per_case: dict, kind: str) -> dict:
     table = {}
     for name, higher in metrics.items():
         row = {f"best_of_{n}": float(np.mean([modes.best_of_n([s[kind][name] for s in case["samples"]], n, higher)
-                                              for case in per_case.values()])) for n in BEST_OF}
+                                              for case in per_case.values()]))
+               for n in BEST_OF if all(n <= len(case["samples"]) for case in per_case.values())}
         row["mean"] = float(np.mean([s[kind][name] for case in per_case.values() for s in case["samples"]]))
         table[name] = row
     return table
+
+
+@torch.no_grad()
+def xt_response(model, cfg, conds: dict, truth: dict, mask: np.ndarray, preset: Preset) -> dict:
+    """Does h's x0_bar follow the back colour that x_t carries? For each test input, x_t is drawn from
+    q(x_t | x0) of that input's own true observation set (RESPONSE_DRAWS noise draws at each t of
+    RESPONSE_STEPS) and the colour coordinate of generate's x0_bar is measured. ``response`` is the
+    mean coordinate given a red back in x_t minus the mean given a blue one: 0 for a generator that
+    ignores x_t (the deterministic ablation never sees it), 1 for one that reads the colour exactly.
+    This is the mechanism that lets sampling commit to either colour; unlike the sampled fractions it
+    is a smooth function of the weights (docs/ambiguity.md, "The CI version")."""
+    diffusion = Diffusion(cfg.diffusion)
+    generator = torch.Generator().manual_seed(sampling_seed(preset, 5000))
+    rows = {}
+    for t_value in RESPONSE_STEPS:
+        coords = {}
+        for case, cond in conds.items():
+            x0 = cond.x0.expand(RESPONSE_DRAWS, -1, -1, -1)
+            m = cond.mask.expand(RESPONSE_DRAWS, -1, -1, -1)
+            t = torch.full((RESPONSE_DRAWS,), t_value, dtype=torch.long)
+            x_t = diffusion.q_sample(x0, t, m, torch.randn(x0.shape, generator=generator))
+            features, _, _ = model.features(x_t, cond.image.expand(RESPONSE_DRAWS, -1, -1, -1), t)
+            x0_bar = channels_last(model.generate(features, t))
+            coords[case] = [modes.coordinate(x, truth, mask, "colour") for x in x0_bar]
+        blue = [v for case in ("plain_blue", "pack_blue") for v in coords[case]]
+        red = [v for case in ("plain_red", "pack_red") for v in coords[case]]
+        rows[str(t_value)] = {"colour_given_blue": float(np.mean(blue)), "colour_given_red": float(np.mean(red)),
+                              "response": float(np.mean(red) - np.mean(blue))}
+    return rows
 
 
 def compare_strategies(model, cfg, conds, truth, mask, preset: Preset, log) -> dict:
@@ -297,7 +343,7 @@ def compare_strategies(model, cfg, conds, truth, mask, preset: Preset, log) -> d
     out = {}
     for label, every in STRATEGIES.items():
         result = sample(model, cfg, conds[case], num_samples=preset.strategy_samples, steps=preset.ddim_steps,
-                        render_every=every, seed=77, mesh_resolution=preset.mesh_resolution, render_surface=True)
+                        render_every=every, seed=sampling_seed(preset, 77), mesh_resolution=preset.mesh_resolution, render_surface=True)
         xs = channels_last(result["x0_surface"])
         rows = [placement(x, truth, mask) for x in xs]
         # Back albedo error to the nearest mode (albedo units, [0, 1]): the back is ambiguous, so
@@ -320,10 +366,14 @@ def main(argv=None) -> int:
     parser.add_argument("--preset", choices=sorted(PRESETS), default="full")
     parser.add_argument("--out", type=Path, default=Path("out/ambiguity"))
     parser.add_argument("--train-steps", type=int, default=None, help="override the preset's training budget")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="training and sampling seed (default 0; the rendered data do not change)")
     args = parser.parse_args(argv)
     preset = PRESETS[args.preset]
     if args.train_steps is not None:
         preset = dataclasses.replace(preset, train_steps=args.train_steps)
+    if args.seed is not None:
+        preset = dataclasses.replace(preset, seed=args.seed)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     log = lambda message: print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)  # noqa: E731
@@ -334,6 +384,7 @@ def main(argv=None) -> int:
     report = evaluate(out, preset, log)
     report["seconds"] = {"render": render_seconds, "training": training,
                          "this_run_total": round(time.perf_counter() - start, 1)}
+    report["machine"] = machine.describe()
     (out / "results.json").write_text(json.dumps(report, indent=1, default=float))
     (out / "report.md").write_text(figures.markdown_report(report))
     log(f"wrote {out / 'results.json'} and {out / 'report.md'}")

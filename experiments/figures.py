@@ -167,11 +167,19 @@ def markdown_report(report: dict) -> str:
     for kind in kinds:
         lines += [f"| {KIND_TITLES[kind]} | {name} | {v['front']:.2e} | {v['back']:.2e} | {v['ratio']:.1f} |"
                   for name, v in report["summary"][kind]["variance"].items()]
+    if "xt_response" in report:
+        lines += ["", "**Does x0_bar follow the back colour in x_t?** (colour coordinate of generate's x0_bar for x_t drawn "
+                  "from each test input's own x0; response = given red - given blue: 0 ignores x_t, 1 reads it exactly):", "",
+                  "| t | given a blue back | given a red back | response |", "|---|---|---|---|"]
+        lines += [f"| {t} | {row['colour_given_blue']:.2f} | {row['colour_given_red']:.2f} | {row['response']:.2f} |"
+                  for t, row in report["xt_response"].items()]
+    ns = [int(key.removeprefix("best_of_")) for key in next(iter(report["best_of_n"][kinds[0]].values())) if key != "mean"]
     lines += ["", "**Best of N** (each input's own back is the truth; mean over inputs; PSNR in dB, angles in degrees):", "",
-              "| observations | metric | N = 1 | N = 5 | N = 10 | mean over samples |", "|---|---|---|---|---|---|"]
+              "| observations | metric | " + " | ".join(f"N = {n}" for n in ns) + " | mean over samples |",
+              "|---|---|" + "---|" * len(ns) + "---|"]
     for kind in kinds:
         for name, row in report["best_of_n"][kind].items():
-            lines.append(f"| {KIND_TITLES[kind]} | {name} | " + " | ".join(_f(row[f"best_of_{n}"], 2) for n in (1, 5, 10)) +
+            lines.append(f"| {KIND_TITLES[kind]} | {name} | " + " | ".join(_f(row[f"best_of_{n}"], 2) for n in ns) +
                          f" | {_f(row['mean'], 2)} |")
     st = report["strategies"]
     lines += ["", "**Render strategies** (first test input, same seeds; quality of the reconstructed surface):", "",
