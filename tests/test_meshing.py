@@ -145,7 +145,11 @@ def test_export_and_reload(tmp_path, suffix):
     back = trimesh.load(path, force="mesh", process=False)
     assert len(back.vertices) == len(mesh.vertices) and len(back.faces) == len(mesh.faces)
     np.testing.assert_allclose(back.vertices, mesh.vertices, atol=1e-6)
-    if suffix == ".obj":
+    if suffix == ".obj":   # sRGB 8-bit as floats after each "v x y z", read from the text itself
+        rows = [line.split()[1:] for line in path.read_text().splitlines() if line.startswith("v ")]
+        rgb = np.array([[float(v) for v in row[3:6]] for row in rows])
+        np.testing.assert_array_equal(np.round(rgb * 255).astype(np.uint8), mesh.visual.vertex_colors[:, :3])
+        assert rgb[:, 0].min() < 40 / 255 and rgb[:, 0].max() > 220 / 255    # the gradient, not a constant
         return
     assert back.visual.kind == "vertex"
     colours = np.asarray(back.visual.vertex_colors)

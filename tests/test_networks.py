@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -271,12 +272,51 @@ def test_shading_shapes_broadcast_and_gradient():
 
 # --- sizes ----------------------------------------------------------------------------------------------------------
 
-def test_parameter_counts():
+def conv(i, o, k=3): return i * o * k * k + o                # noqa: E704 - parameter counts by hand
+def linear(i, o): return i * o + o                          # noqa: E704
+def norm(c): return 2 * c                                   # noqa: E704 - GroupNorm's weight and bias
+
+
+def resblock(i, o, td):
+    return norm(i) + conv(i, o) + linear(td, o) + norm(o) + conv(o, o) + (conv(i, o, 1) if i != o else 0)
+
+
+def unet(in_ch, out_ch, channels, td):
+    """The U-Net of model/unet.py's docstring: stem, one block per level (stride-2 conv between), a
+    bottleneck block, decoder blocks on [up, skip] with nearest + conv upsampling, GroupNorm + conv head."""
+    total, prev = conv(in_ch, channels[0]), channels[0]
+    for level, ch in enumerate(channels):
+        total += resblock(prev, ch, td) + (conv(ch, ch) if level < len(channels) - 1 else 0)
+        prev = ch
+    total += resblock(prev, prev, td)
+    for level in reversed(range(len(channels))):
+        total += resblock(prev + channels[level], channels[level], td) + (conv(channels[level], channels[level]) if level else 0)
+        prev = channels[level]
+    return total + norm(prev) + conv(prev, out_ch)
+
+
+def expected_counts(cfg: NetworkConfig) -> dict[str, int]:
+    td, pe = cfg.time_dim, 3 * (1 + 2 * cfg.pe_frequencies)
+    time_mlp = 2 * linear(td, td)
+    f_in = pe + cfg.feature_dim
+    f = sum(linear(f_in if i == 0 else cfg.f_hidden + (f_in if i == cfg.f_layers // 2 else 0), cfg.f_hidden)
+            for i in range(cfg.f_layers)) + linear(cfg.f_hidden, 4)
+    s = linear(3 + cfg.light_dim + td, cfg.s_hidden) + linear(cfg.s_hidden, cfg.s_hidden) + linear(cfg.s_hidden, 3)
+    return {"g": time_mlp + unet(14 + 3, cfg.feature_dim, cfg.g_channels, td) + linear(cfg.g_channels[-1], cfg.light_dim),
+            "h": time_mlp + unet(cfg.feature_dim, 14, cfg.h_channels, td), "f": f, "s": s}
+
+
+def test_parameter_counts_match_the_architecture_and_the_docs():
+    """Counts by hand from the documented architecture (above), and the table of docs/model.md."""
+    table = {}
+    for line in (Path(__file__).resolve().parents[1] / "docs" / "model.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if cells[0] in ("tiny", "paper") and len(cells) == 6:
+            table[cells[0]] = [int(c.replace(",", "")) for c in cells[1:]]
     for name, cfg in (("tiny", CFG), ("paper", paper().network)):
         nets = {"g": FeatureNet(cfg), "h": GeneratorNet(cfg), "f": SDFField(cfg), "s": ShadingNet(cfg)}
         counts = {key: count_parameters(net) for key, net in nets.items()}
         print(f"\n{name} parameter counts: " + ", ".join(f"{k} {v:,}" for k, v in counts.items())
               + f", total {sum(counts.values()):,}")
-        assert all(v > 0 for v in counts.values())
-        if name == "paper":
-            assert counts["g"] > counts["h"] > counts["f"] > counts["s"]
+        assert counts == expected_counts(cfg)
+        assert table[name] == [*counts.values(), sum(counts.values())], f"docs/model.md's {name} row is out of date"

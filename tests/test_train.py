@@ -1,5 +1,6 @@
 """Training: checkpoints, resume after kill -9, DDP under torchrun, non-finite losses, and that
 the tiny config really learns on shards of the synthetic person."""
+import dataclasses
 import json
 import os
 import signal
@@ -161,8 +162,11 @@ def test_deterministic_ablation_ignores_the_noisy_observations(shards, tmp_path)
     batch = next(iter(make_loader(expand_shards(shards), cfg, resample=True)))
     torch.manual_seed(0)
     model = DiffHuman(cfg)
-    draws = [training_losses(model, batch, Diffusion(cfg.diffusion), cfg, torch.Generator().manual_seed(s))
-             for s in (1, 1)]
-    assert draws[0]["vlb_generate"] == draws[1]["vlb_generate"]
-    other = training_losses(model, batch, Diffusion(cfg.diffusion), cfg, torch.Generator().manual_seed(2))
-    assert other["vlb_generate"] == draws[0]["vlb_generate"]  # generate sees no noise at all
+    draws = [training_losses(model, batch, Diffusion(cfg.diffusion), cfg, torch.Generator().manual_seed(s))["vlb_generate"]
+             for s in (1, 2)]
+    assert draws[0] == draws[1]                                # generate sees no noise at all
+    # Control: the same networks without the ablation see x_t, so the two seeds' t and noise differ.
+    diffusion_cfg = dataclasses.replace(cfg, diffusion=dataclasses.replace(cfg.diffusion, deterministic=False))
+    noisy = [training_losses(model, batch, Diffusion(diffusion_cfg.diffusion), diffusion_cfg,
+                             torch.Generator().manual_seed(s))["vlb_generate"] for s in (1, 2)]
+    assert noisy[0] != noisy[1]
