@@ -35,6 +35,9 @@ def test_shipped_jobs_parse_and_paper_scale_adds_up():
     ("[points]\nsigmas_m = [0.01, -1]\n", "[points]", "sigmas_m"),
     ("[lighting]\nev_jitter = -1\n", "[lighting] ev_jitter", "must not be negative"),
     ("seed = 1.5\n", "seed", "expected an integer"),
+    ("[camera]\nyaw_jitter_deg = nan\n", "[camera] yaw_jitter_deg", "must be a finite number, got nan"),
+    ("[lighting]\nev = inf\n", "[lighting] ev", "must be a finite number, got inf"),
+    ("[lighting]\nrotation_deg = -nan\n", "[lighting] rotation_deg", "must be a finite number"),
     ("[image\n", "file", "not valid TOML"),
 ])
 def test_bad_job_names_file_and_key(tmp_path, text, key, reason):

@@ -1,9 +1,13 @@
 """Planning is a pure function of the job and the inputs: seeds come from (job seed, scan id,
 view index) only; slices partition the shards."""
+import hashlib
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 from dataprep.jobs import JobSpec, parse_job
-from dataprep.plan import example_seed, make_plan
+from dataprep.plan import example_seed, make_plan, plan_example
 from dataprep.scans import ScanSource
 
 
@@ -52,3 +56,78 @@ def test_slices_partition_the_shards():
     slices = [plan.slice(i, 3) for i in range(3)]
     names = [s.name for part in slices for s in part]
     assert sorted(names) == sorted(s.name for s in plan.shards) and len(names) == len(set(names)) == 7
+
+
+# --- the documented draws (docs/jobs.md, "Seeds" and "Per-example values"), re-implemented here ----------------
+
+def documented_seed(job_seed: int, scan_id: str, view_index: int) -> int:
+    """docs/jobs.md: int.from_bytes(sha256(f"{job seed}/{scan_id}/{view_index}")[:8], "little") >> 1."""
+    return int.from_bytes(hashlib.sha256(f"{job_seed}/{scan_id}/{view_index}".encode()).digest()[:8], "little") >> 1
+
+
+def documented_draws(job: dict, scan_id: str, k: int, hdris: list[str]) -> dict:
+    """The seven draws of docs/jobs.md in their documented order, from numpy.random.default_rng(seed),
+    written from the page and not from dataprep.plan."""
+    cam, light = job.get("camera", {}), job.get("lighting", {})
+    views, span = cam.get("views_per_scan", 8), cam.get("yaw_span_deg", 360.0)
+    yaw_j, pitch_j, roll_j = cam.get("yaw_jitter_deg", 10.0), cam.get("pitch_jitter_deg", 10.0), cam.get("roll_jitter_deg", 0.0)
+    fov = cam.get("fov_deg", [25.0, 35.0])
+    rng = np.random.default_rng(documented_seed(job.get("seed", 0), scan_id, k))
+    yaw = (span * k / views + rng.uniform(-yaw_j, yaw_j)) % 360.0                  # 1
+    pitch = cam.get("pitch_deg", 0.0) + rng.uniform(-pitch_j, pitch_j)              # 2
+    roll = rng.uniform(-roll_j, roll_j)                                             # 3
+    fov_deg = rng.uniform(*fov) if isinstance(fov, list) else fov                   # 4
+    pick = min(int(rng.uniform() * len(hdris)), max(0, len(hdris) - 1))             # 5: always one draw
+    rotation = rng.uniform(0.0, 360.0)                                              # 6
+    ev = light.get("ev", 0.0) + rng.uniform(-light.get("ev_jitter", 0.5), light.get("ev_jitter", 0.5))   # 7
+    if light.get("rotation", "random") == "fixed":
+        rotation = light.get("rotation_deg", 0.0)
+    hdri = None
+    if hdris:
+        hdri = hdris[pick] if light.get("hdri", "random") == "random" else hdris[k % len(hdris)]
+    return {"yaw_deg": yaw, "pitch_deg": pitch, "roll_deg": roll, "fov_deg": fov_deg, "hdri_id": hdri,
+            "rotation_deg": rotation, "ev": ev}
+
+
+JOBS = {
+    "defaults": {},
+    "seeded, narrow yaw arc, roll": {"seed": -12, "camera": {"views_per_scan": 5, "yaw_span_deg": 90.0,
+                                                            "roll_jitter_deg": 3.0, "fov_deg": [20.0, 22.0]}},
+    "front only, cycle, fixed rotation, ev": {"camera": {"views_per_scan": 4, "yaw_span_deg": 0.0},
+                                               "lighting": {"hdri": "cycle", "rotation": "fixed", "rotation_deg": 45.0,
+                                                            "ev": -1.0, "ev_jitter": 0.25}},
+    "no jitter at all": {"seed": 7, "camera": {"views_per_scan": 2, "yaw_jitter_deg": 0.0, "pitch_jitter_deg": 0.0},
+                         "lighting": {"ev_jitter": 0.0}},
+}
+
+
+@pytest.mark.parametrize("name", JOBS)
+@pytest.mark.parametrize("hdri_count", [0, 1, 3])
+def test_plan_follows_the_documented_draws(name, hdri_count):
+    spec = JOBS[name]
+    job = parse_job(spec)
+    hdris = [f"sky_{i}" for i in range(hdri_count)]
+    for scan_id in ("spot", "b"):
+        for k in range(job.camera.views_per_scan):
+            task = plan_example(job, scan_id, k, hdris)
+            assert task.seed == documented_seed(job.seed, scan_id, k)
+            drawn = {field: getattr(task, field) for field in documented_draws(spec, scan_id, k, hdris)}
+            assert drawn == pytest.approx(documented_draws(spec, scan_id, k, hdris)), (name, scan_id, k)
+
+
+def test_the_numbers_quoted_in_docs_jobs_md():
+    """docs/jobs.md quotes these; the hand re-implementation above must give them too."""
+    assert documented_seed(7, "spot", 0) == 156316390181818443 and 156316390181818443 & 0xFFFFFFFF == 3176910923
+    for n in (0, 1, 2, 5):   # draw 5 always consumes one number, so the HDRI count changes nothing else
+        drawn = documented_draws({}, "scan", 0, [f"h{i}" for i in range(n)])
+        assert round(drawn["rotation_deg"], 2) == 96.82 and round(drawn["ev"], 3) == -0.183
+        assert drawn == pytest.approx({f: getattr(plan_example(parse_job({}), "scan", 0, [f"h{i}" for i in range(n)]), f)
+                                       for f in drawn})
+
+
+def test_a_misordered_draw_is_caught():
+    """Control: swapping two draws of the documented order (rotation before the HDRI pick) changes the values."""
+    rng = np.random.default_rng(documented_seed(0, "scan", 0))
+    [rng.uniform() for _ in range(4)]
+    swapped_rotation = rng.uniform(0.0, 360.0)
+    assert round(swapped_rotation, 2) != round(plan_example(parse_job({}), "scan", 0, ["a", "b"]).rotation_deg, 2)
