@@ -1,6 +1,7 @@
 """`model sample`: outputs for an RGBA photo and a shard example, every strategy, and clear
 errors for bad inputs. Uses a tiny checkpoint trained for two steps on the synthetic person."""
 import json
+import math
 
 import numpy as np
 import pytest
@@ -103,10 +104,16 @@ def test_eval_writes_json_and_a_paper_style_table(trained, tmp_path, capsys):
     assert code == 0, capsys.readouterr().err
     report = json.loads((out / "metrics.json").read_text())
     summary = report["summary"]
-    for name in ("albedo_front_psnr", "albedo_back_ssim", "normal_front_angle", "shaded_front_psnr"):
-        entry = summary[name]
-        best, mean = entry["best_of_n"], entry["mean"]
-        assert (best >= mean) if entry["higher_is_better"] else (best <= mean), name  # best of N is never worse
+    # The summary recomputed by hand from the per-sample rows it reports: best of N per example
+    # (max where higher is better, min otherwise) averaged over examples; mean and std over samples.
+    for name, higher in (("albedo_front_psnr", True), ("albedo_back_ssim", True), ("normal_front_angle", False),
+                         ("shaded_front_psnr", True)):
+        rows = [[s[name] for s in example["samples"]] for example in report["examples"].values()]
+        flat = [v for row in rows for v in row]
+        mean = sum(flat) / len(flat)
+        assert summary[name] == pytest.approx({
+            "best_of_n": sum(max(row) if higher else min(row) for row in rows) / len(rows), "mean": mean,
+            "std": math.sqrt(sum((v - mean) ** 2 for v in flat) / len(flat)), "higher_is_better": higher}), name
     assert report["lpips"].startswith("not computed")  # never a faked number
     table = (out / "metrics.md").read_text()
     assert "best of N = 2" in table and "mean ± std" in table and "Alb. B PSNR" in table
