@@ -57,7 +57,7 @@ STRATEGIES = {"every step": 1, "every 10": 10, "every 25": 25, "final only": 0}
 # of one CPU model (docs/ambiguity.md, "What differs between machines").
 TRAIN_THREADS = 1                        # per training process; the two models train side by side
 EVAL_THREADS = 2
-RESPONSE_STEPS = (100, 300, 500)         # t of the x_t-response probe (cosine: abar_t 0.97, 0.72, 0.50)
+RESPONSE_STEPS = (100, 300, 500)         # t of the x_t-response probe (cosine: abar_t 0.97, 0.79, 0.49)
 RESPONSE_DRAWS = 8                      # noise draws per test input and t
 BEST_OF = (1, 5, 10)
 
