@@ -43,6 +43,7 @@ from PIL import Image
 
 from .canonical import AXES, UNITS, rotation_to_canonical
 from .colour import decode_8bit_srgb, linear_to_srgb, srgb_to_linear
+from .mesh_files import check_mesh_file
 from .scan import Scan, ScanError
 
 MESH_EXTS = (".obj", ".ply", ".glb", ".gltf")
@@ -187,6 +188,7 @@ def load_scan(source: ScanSource) -> Scan:
         raise ScanError(path, "mesh file not found")
     fmt = path.suffix.lower().lstrip(".")
     try:
+        check_mesh_file(path)     # truncated or malformed files are errors, not partial meshes
         named, notes = _named_textures(path, fmt)
     except OSError as err:        # unreadable mesh or MTL (permissions, a folder named *.obj)
         raise ScanError(err.filename or path, f"cannot read: {err.strerror or err}") from None

@@ -1,0 +1,148 @@
+"""Integrity of a mesh file before trimesh reads it: truncated and malformed files are errors.
+
+trimesh reads what it can: an OBJ cut in the middle of a face record, or a binary PLY or GLB cut
+short by an interrupted copy, loads as a partial mesh without a word. These checks read only the
+file's own structure (OBJ records, the PLY header's counts, the GLB header and chunk lengths)
+and raise a ScanError naming the file, the line or byte count, and the reason. Written by hand
+because the readers the project uses do not refuse such files (trimesh 4 loaded the cut files of
+tests/test_mesh_files.py as partial meshes when this was written).
+"""
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+from .scan import ScanError
+
+PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+             "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+OBJ_FIELDS = {"v": 3, "vt": 1, "vn": 3}     # numeric fields a record needs at least
+
+
+def check_mesh_file(path: Path) -> None:
+    suffix = path.suffix.lower()
+    if suffix == ".obj":
+        check_obj(path)
+    elif suffix == ".ply":
+        check_ply(path)
+    elif suffix == ".glb":
+        check_glb(path)
+
+
+def _numbers(fields: list[str]) -> bool:
+    try:
+        [float(f) for f in fields]
+    except ValueError:
+        return False
+    return True
+
+
+def check_obj(path: Path) -> None:
+    """Every v / vt / vn record has its numbers, every face at least three well-formed vertex
+    references ("i", "i/j", "i//k" or "i/j/k", integers) within the counts of the file."""
+    counts = {"v": 0, "vt": 0, "vn": 0}
+    faces = []      # (line number, [(v, vt, vn) per corner])
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for number, line in enumerate(f, 1):
+            fields = line.split("#", 1)[0].split()
+            if not fields:
+                continue
+            kind, values = fields[0], fields[1:]
+            if kind in OBJ_FIELDS:
+                if len(values) < OBJ_FIELDS[kind] or not _numbers(values[:4]):
+                    raise ScanError(path, f"line {number}: {kind!r} record needs {OBJ_FIELDS[kind]} numbers, "
+                                          f"got {' '.join(values)!r}")
+                counts[kind] += 1
+            elif kind == "f":
+                if len(values) < 3:
+                    raise ScanError(path, f"line {number}: face with {len(values)} vertices (a cut-off record?)")
+                corners = []
+                for ref in values:
+                    parts = ref.split("/")
+                    ok = 1 <= len(parts) <= 3 and parts[0] and (len(parts) < 2 or parts[1] or len(parts) == 3) \
+                        and (len(parts) < 3 or parts[2])
+                    try:
+                        corners.append(tuple(int(p) if p else None for p in parts) if ok else None)
+                    except ValueError:
+                        corners.append(None)
+                    if corners[-1] is None:
+                        raise ScanError(path, f"line {number}: malformed face vertex {ref!r} (a cut-off record?)")
+                faces.append((number, corners))
+    for number, corners in faces:
+        for corner in corners:
+            for index, kind in zip(corner, ("v", "vt", "vn")):
+                if index is not None and not (1 <= abs(index) <= counts[kind]):
+                    raise ScanError(path, f"line {number}: face refers to {kind} {index}, the file has {counts[kind]}")
+
+
+def check_ply(path: Path) -> None:
+    """The body is at least as long as the header's element counts need (binary: bytes, with three
+    indices per face as the minimum of a list; ascii: lines)."""
+    with open(path, "rb") as f:
+        data = f.read()
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise ScanError(path, "not a PLY file (no 'ply' magic or no end_header)")
+    body = data.index(b"\n", end) + 1
+    header = data[:body].decode("ascii", errors="replace").splitlines()
+    fmt, elements = None, []       # [(name, count, [(kind, size or (count size, item size))])]
+    for line in header:
+        words = line.split()
+        if words[:1] == ["format"] and len(words) >= 2:
+            fmt = words[1]
+        elif words[:1] == ["element"] and len(words) == 3:
+            elements.append((words[1], int(words[2]), []))
+        elif words[:1] == ["property"] and elements:
+            if words[1] == "list" and len(words) == 5:
+                elements[-1][2].append(("list", (PLY_SIZES.get(words[2], 0), PLY_SIZES.get(words[3], 0))))
+            elif len(words) == 3:
+                elements[-1][2].append(("scalar", PLY_SIZES.get(words[1], 0)))
+    if fmt == "ascii":
+        lines = [line for line in data[body:].splitlines() if line.strip()]
+        needed = sum(count for _, count, _ in elements)
+        if len(lines) < needed:
+            raise ScanError(path, f"truncated: {len(lines)} data lines, the header declares {needed} records")
+        return
+    needed = 0
+    for name, count, properties in elements:
+        record = 0
+        for kind, size in properties:
+            if kind == "scalar":
+                record += size
+            else:   # a list: its count, then at least 3 items for a face's indices
+                record += size[0] + (3 * size[1] if name == "face" else 0)
+        needed += count * record
+    if len(data) - body < needed:
+        raise ScanError(path, f"truncated: {len(data) - body} bytes after the header, its element counts "
+                              f"need at least {needed}")
+
+
+def check_glb(path: Path) -> None:
+    """The GLB header's length is the file's, the chunks fit, and every bufferView lies inside the
+    binary chunk (glTF 2.0, "GLB File Format Specification")."""
+    data = path.read_bytes()
+    if len(data) < 20 or data[:4] != b"glTF":
+        raise ScanError(path, "not a GLB file (no 'glTF' magic)")
+    _, length = struct.unpack_from("<II", data, 4)
+    if length != len(data):
+        raise ScanError(path, f"truncated: {len(data)} bytes, the GLB header says {length}")
+    json_length, json_type = struct.unpack_from("<II", data, 12)
+    if json_type != 0x4E4F534A or 20 + json_length > len(data):
+        raise ScanError(path, "malformed GLB: the JSON chunk does not fit the file")
+    try:
+        document = json.loads(data[20:20 + json_length])
+    except ValueError as err:
+        raise ScanError(path, f"malformed GLB: its JSON does not parse ({err})") from None
+    offset, binary = 20 + json_length, 0
+    if offset + 8 <= len(data):
+        binary, _ = struct.unpack_from("<II", data, offset)
+        if offset + 8 + binary > len(data):
+            raise ScanError(path, "truncated: the binary chunk is longer than the file")
+    buffers = document.get("buffers", [])
+    for k, view in enumerate(document.get("bufferViews", [])):
+        buffer = buffers[view.get("buffer", 0)] if view.get("buffer", 0) < len(buffers) else {}
+        available = binary if "uri" not in buffer else buffer.get("byteLength", 0)
+        if view.get("byteOffset", 0) + view.get("byteLength", 0) > available:
+            raise ScanError(path, f"truncated: bufferView {k} ends at byte {view.get('byteOffset', 0) + view.get('byteLength', 0)}"
+                                  f" of a {available}-byte buffer")
