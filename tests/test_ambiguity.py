@@ -3,7 +3,8 @@ end to end at a 1,500-step budget, asserting only what that budget shows on ever
 (docs/ambiguity.md, "The CI version", has the study and the reasons).
 
 Budget: 339-408 s per run on a 2-core Intel Xeon (the slower of the two machines CI has met),
-alone, 6 seeds. It runs under TIMEOUT_S, about three times that.
+alone, 6 seeds; 342-489 s inside three fresh-clone `.ci/run`s (the last on a slower spell of the
+shared machine). It runs under TIMEOUT_S, 2.5-3.5 times that.
 
 Asserted, with thresholds set from the spread over those seeds (experiments.claims computes every
 figure; `python -m experiments.seed_spread` regenerates the table):
