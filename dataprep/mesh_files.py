@@ -10,6 +10,7 @@ tests/test_mesh_files.py as partial meshes when this was written).
 from __future__ import annotations
 
 import json
+import re
 import struct
 from pathlib import Path
 
@@ -18,6 +19,17 @@ from .scan import ScanError
 PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
 OBJ_FIELDS = {"v": 3, "vt": 1, "vn": 3}     # numeric fields a record needs at least
+# A face corner: "v", "v/vt", "v/vt/vn" or "v//vn" (1-based, negative = relative).
+OBJ_CORNER = re.compile(r"(-?\d+)(?:/(-?\d+)(?:/(-?\d+))?|//(-?\d+))?")
+GLB_JSON = 0x4E4F534A                        # chunk type of a GLB's JSON chunk
+
+
+def glb_document(data: bytes) -> dict:
+    """The JSON document of a GLB's first chunk (ValueError or struct.error if it has none)."""
+    json_length, json_type = struct.unpack_from("<II", data, 12)
+    if json_type != GLB_JSON or 20 + json_length > len(data):
+        raise ValueError("the JSON chunk does not fit the file")
+    return json.loads(data[20:20 + json_length])
 
 
 def check_mesh_file(path: Path) -> None:
@@ -38,11 +50,20 @@ def _numbers(fields: list[str]) -> bool:
     return True
 
 
+def _corner(ref: str) -> tuple[int, int | None, int | None] | None:
+    """(v, vt, vn) of one face corner, None where the corner omits it; None if malformed."""
+    match = OBJ_CORNER.fullmatch(ref)
+    if match is None:
+        return None
+    v, vt, vn, vn_only = match.groups()
+    return int(v), (int(vt) if vt else None), (int(vn or vn_only) if (vn or vn_only) else None)
+
+
 def check_obj(path: Path) -> None:
     """Every v / vt / vn record has its numbers, every face at least three well-formed vertex
     references ("i", "i/j", "i//k" or "i/j/k", integers) within the counts of the file."""
     counts = {"v": 0, "vt": 0, "vn": 0}
-    faces = []      # (line number, [(v, vt, vn) per corner])
+    largest = []    # (line number, largest |index| of v, vt, vn among the face's corners, or None)
     with open(path, encoding="utf-8", errors="replace") as f:
         for number, line in enumerate(f, 1):
             fields = line.split("#", 1)[0].split()
@@ -57,23 +78,16 @@ def check_obj(path: Path) -> None:
             elif kind == "f":
                 if len(values) < 3:
                     raise ScanError(path, f"line {number}: face with {len(values)} vertices (a cut-off record?)")
-                corners = []
-                for ref in values:
-                    parts = ref.split("/")
-                    ok = 1 <= len(parts) <= 3 and parts[0] and (len(parts) < 2 or parts[1] or len(parts) == 3) \
-                        and (len(parts) < 3 or parts[2])
-                    try:
-                        corners.append(tuple(int(p) if p else None for p in parts) if ok else None)
-                    except ValueError:
-                        corners.append(None)
-                    if corners[-1] is None:
+                corners = [_corner(ref) for ref in values]
+                for ref, corner in zip(values, corners):
+                    if corner is None:
                         raise ScanError(path, f"line {number}: malformed face vertex {ref!r} (a cut-off record?)")
-                faces.append((number, corners))
-    for number, corners in faces:
-        for corner in corners:
-            for index, kind in zip(corner, ("v", "vt", "vn")):
-                if index is not None and not (1 <= abs(index) <= counts[kind]):
-                    raise ScanError(path, f"line {number}: face refers to {kind} {index}, the file has {counts[kind]}")
+                given = [[abs(c[k]) for c in corners if c[k] is not None] for k in range(3)]
+                largest.append((number, *(max(ix) if ix else None for ix in given)))
+    for number, *indices in largest:
+        for index, kind in zip(indices, ("v", "vt", "vn")):
+            if index is not None and not 1 <= index <= counts[kind]:
+                raise ScanError(path, f"line {number}: face refers to {kind} {index}, the file has {counts[kind]}")
 
 
 def check_ply(path: Path) -> None:
@@ -127,14 +141,11 @@ def check_glb(path: Path) -> None:
     _, length = struct.unpack_from("<II", data, 4)
     if length != len(data):
         raise ScanError(path, f"truncated: {len(data)} bytes, the GLB header says {length}")
-    json_length, json_type = struct.unpack_from("<II", data, 12)
-    if json_type != 0x4E4F534A or 20 + json_length > len(data):
-        raise ScanError(path, "malformed GLB: the JSON chunk does not fit the file")
     try:
-        document = json.loads(data[20:20 + json_length])
+        document = glb_document(data)
     except ValueError as err:
-        raise ScanError(path, f"malformed GLB: its JSON does not parse ({err})") from None
-    offset, binary = 20 + json_length, 0
+        raise ScanError(path, f"malformed GLB: {err}") from None
+    offset, binary = 20 + struct.unpack_from("<I", data, 12)[0], 0
     if offset + 8 <= len(data):
         binary, _ = struct.unpack_from("<II", data, offset)
         if offset + 8 + binary > len(data):

@@ -43,7 +43,7 @@ from PIL import Image
 
 from .canonical import AXES, UNITS, rotation_to_canonical
 from .colour import decode_8bit_srgb, linear_to_srgb, srgb_to_linear
-from .mesh_files import check_mesh_file
+from .mesh_files import check_mesh_file, glb_document
 from .scan import Scan, ScanError
 
 MESH_EXTS = (".obj", ".ply", ".glb", ".gltf")
@@ -399,10 +399,7 @@ def _gltf_declares_texture(path: Path) -> bool:
     """Whether a glTF/GLB's JSON gives any material a baseColorTexture."""
     try:
         data = path.read_bytes()
-        if data[:4] == b"glTF":            # GLB: 12-byte header, then the JSON chunk
-            length, kind = struct.unpack_from("<I4s", data, 12)
-            data = data[20:20 + length] if kind == b"JSON" else b"{}"
-        header = json.loads(data)
+        header = glb_document(data) if data[:4] == b"glTF" else json.loads(data)
     except (OSError, ValueError, struct.error):
         return False
     return any("baseColorTexture" in m.get("pbrMetallicRoughness", {}) for m in header.get("materials", []))

@@ -3,7 +3,9 @@ reason (issue 14, item 4), while whole files, including the real third-party ass
 Each cut file is checked to load in trimesh as a partial mesh (the silent failure being fixed)."""
 from __future__ import annotations
 
+import json
 import shutil
+import struct
 from pathlib import Path
 
 import pytest
@@ -99,8 +101,6 @@ def test_a_glb_cut_short_and_one_whose_views_overrun(tmp_path):
     with pytest.raises(ScanError, match=rf"cut\.glb: truncated: {int(len(data) * 0.8)} bytes, the GLB header says {len(data)}"):
         load_scan_path(scan_folder(tmp_path, "cut.glb", data[: int(len(data) * 0.8)]))
     # A consistent header around a short binary chunk: every length rewritten, the views still point past it.
-    import json
-    import struct
     json_length = struct.unpack_from("<I", data, 12)[0]
     document, binary = data[20:20 + json_length], data[28 + json_length:]
     short = binary[: len(binary) // 2]

@@ -21,6 +21,7 @@ from dataprep.execute import run_job
 from dataprep.jobs import load_job
 from dataprep.shards import read_shard
 from dataprep.synth import write_synth_hdri
+from dataprep.verify import verify_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 RES = 64
@@ -42,6 +43,8 @@ def examples(tmp_path_factory) -> list:
                               camera=dataclasses.replace(job.camera, pitch_jitter_deg=20.0, yaw_jitter_deg=30.0))
     summary = run_job(job, base / "scans", base / "hdri", base / "out", workers=0, progress=False)
     assert summary.ok and summary.examples == 2
+    report = verify_dataset(base / "out")
+    assert report.ok and not report.warnings, report.problems + report.warnings
     return [ex for path in sorted((base / "out").glob("shard-*.tar")) for ex in read_shard(path)]
 
 

@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dataprep.verify import verify_dataset
+
 sys.path.insert(0, str(Path(__file__).parent / "regression"))
 from stats import JOBS, job_stats, reference_path  # noqa: E402
 
@@ -69,6 +71,8 @@ def compare_example(key: str, expected: dict, got: dict, problems: list) -> None
 def test_job_matches_the_reference_statistics(job, tmp_path):
     reference = json.loads(reference_path(job).read_text())
     stats = job_stats(job, tmp_path)
+    report = verify_dataset(tmp_path / "dataset")      # the project's own output is a valid dataset
+    assert report.ok and not report.warnings, report.problems + report.warnings
     assert stats["manifest"] == reference["manifest"], f"{job}: the manifest changed"
     assert sorted(stats["examples"]) == sorted(reference["examples"]), f"{job}: the set of examples changed"
     problems = []

@@ -10,6 +10,7 @@ from model.config import DiffusionConfig
 from model.diffusion import Diffusion
 from model.normalise import BACKGROUND
 from model.samplers import FINAL_ONLY, ddim_sample, ddim_timesteps, guided, initial_noise, render_plan
+from tests.test_diffusion import linear_abar   # the closed form, written once
 
 
 @pytest.mark.parametrize("steps", [1, 2, 7, 100, 1000])
@@ -70,10 +71,6 @@ def hand_ddim(x_T: float, a: float, abars: list[float], eps_from_clipped: bool =
         x = math.sqrt(abar_prev) * x0 + math.sqrt(1 - abar_prev) * eps
         out.append(x)
     return out
-
-
-def linear_abar(t: int, T: int = 1000) -> float:
-    return math.prod(1.0 - (1e-4 + (2e-2 - 1e-4) * (s - 1) / (T - 1)) for s in range(1, t + 1))
 
 
 @pytest.mark.parametrize("a", [0.3, 3.0])
