@@ -18,8 +18,10 @@ vertices.
 Scale: unit "auto" reads the height h of the scan along its up axis in file units and takes
 0.3 <= h <= 3 as metres, 30 <= h <= 300 as centimetres and 300 < h <= 3000 as millimetres;
 any other height is refused as an absurd scale. With an explicit unit ("m", "cm", "mm",
-"in") the height after conversion must lie in [0.05, 5] m. `target_height` then rescales
-uniformly so that the height along Y is exactly that many metres.
+"in") the height after conversion must lie in [0.05, 5] m. `height_m` (the sidecar key, for
+scans whose file unit is no unit at all, such as a head 8 units tall) replaces the unit: the
+scale is height_m / h. A job-wide `target_height` then rescales uniformly so that the height
+along Y is exactly that many metres, whatever the unit or height_m said.
 """
 from __future__ import annotations
 
@@ -81,7 +83,7 @@ def _unit_scale(scan: Scan, height: float, unit: str) -> tuple[float, str]:
 
 
 def canonicalise(scan: Scan, up: str = "+y", facing: str = "+z", unit: str = "auto",
-                 target_height: float | None = None) -> Scan:
+                 target_height: float | None = None, height_m: float | None = None) -> Scan:
     """A new Scan in the canonical frame (see the module docstring); `scan` is not changed.
 
     `up` and `facing` name the source axes (in the frame of `scan.vertices`) that point
@@ -93,11 +95,20 @@ def canonicalise(scan: Scan, up: str = "+y", facing: str = "+z", unit: str = "au
         raise ScanError(scan.source, str(err)) from None
     if target_height is not None and not target_height > 0:
         raise ValueError(f"target_height must be positive, not {target_height!r}")
+    if height_m is not None and unit != "auto":
+        raise ValueError(f"give unit ({unit!r}) or height_m ({height_m!r}), not both")
+    if height_m is not None and not height_m > 0:
+        raise ValueError(f"height_m must be positive, not {height_m!r}")
 
     rotated = np.asarray(scan.vertices, dtype=np.float64) @ rotation.T
     low, high = rotated.min(axis=0), rotated.max(axis=0)
     height = float(high[1] - low[1])
-    scale, unit_used = _unit_scale(scan, height, unit)
+    if height_m is not None:
+        if not height > 0:
+            raise ScanError(scan.source, "height along the up axis is 0: height_m cannot size it")
+        scale, unit_used = height_m / height, f"height_m {height_m:g} (sidecar)"
+    else:
+        scale, unit_used = _unit_scale(scan, height, unit)
     if target_height is not None:
         scale = target_height / height
     translation = -scale * (low + high) / 2
@@ -107,7 +118,7 @@ def canonicalise(scan: Scan, up: str = "+y", facing: str = "+z", unit: str = "au
     step[:3, 3] = translation
     vertices = rotated * scale + translation
     note = (f"canonical: up {up} facing {facing} -> +Y up, +Z facing; unit {unit_used}"
-            f"{' (auto)' if unit == 'auto' else ''}, scale {scale:.6g}, "
+            f"{' (auto)' if unit == 'auto' and height_m is None else ''}, scale {scale:.6g}, "
             f"height {height * scale:.4g} m, bounding box centred at the origin")
     return replace(scan, vertices=vertices, transform=step @ scan.transform,
                    notes=[*scan.notes, note])

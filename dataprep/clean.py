@@ -19,6 +19,8 @@ import pymeshlab
 from .scan import Scan, ScanError
 
 ZERO_AREA = 1e-12   # faces with area below this times the bounding-box diagonal squared
+WARN_REMOVED_FRACTION = 0.01   # cleaning that removes more faces than this warns (notes, job summary)
+WARNING = "warning:"           # notes that start so are counted in the job's summary and manifest
 
 
 def clean_scan(scan: Scan, max_faces: int | None = None) -> Scan:
@@ -61,6 +63,11 @@ def clean_scan(scan: Scan, max_faces: int | None = None) -> Scan:
         raise ScanError(scan.source, "empty mesh: every face is degenerate")
     notes = [f"clean: merged {merged} duplicate vertices, removed {degenerate} degenerate faces, "
              f"{duplicates} duplicate faces, {unreferenced} unreferenced vertices"]
+    removed, before = degenerate + duplicates, len(scan.faces)
+    if removed > WARN_REMOVED_FRACTION * before:
+        # More than a scan's usual few slivers: a broken export or a mesh that is not what it seems.
+        notes.append(f"{WARNING} cleaning removed {removed} of {before} faces ({removed / before:.1%}: "
+                     f"{degenerate} degenerate, {duplicates} duplicate)")
     if max_faces is not None and len(faces) > max_faces:
         before = len(faces)
         vertices, faces, attribute = _decimate(vertices, faces, attribute, scan.uv is not None, max_faces)

@@ -88,8 +88,10 @@ def _render(args) -> int:
         "out": str(args.out), "manifest": str(summary.manifest) if summary.manifest else None,
         "examples": summary.examples, "rendered_shards": summary.rendered_shards,
         "skipped_shards": summary.skipped_shards, "failures": len(summary.failures),
-        "broken_shards": summary.broken_shards, "wall_seconds": round(summary.wall_seconds, 2),
+        "warnings": len(summary.warnings), "broken_shards": summary.broken_shards, "wall_seconds": round(summary.wall_seconds, 2),
         "seconds_per_stage": {k: round(v, 2) for k, v in summary.seconds.items()}}, indent=1))
+    for warning in summary.warnings:
+        print(f"dataprep: {warning['path']}: {warning['warning']}", file=sys.stderr)
     for failure in summary.failures:
         print(f"dataprep: failed: {failure['path']}: {failure['reason']} ({len(failure['examples'])} examples)",
               file=sys.stderr)

@@ -45,6 +45,7 @@ class Summary:
     rendered_shards: int = 0        # shards rendered by this run
     skipped_shards: int = 0         # shards already finished on disk
     failures: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)       # {"scan_id", "path", "warning"} of the scope's scans
     broken_shards: list = field(default_factory=list)  # shards whose worker died (no record)
     seconds: dict = field(default_factory=lambda: {stage: 0.0 for stage in STAGES})
     wall_seconds: float = 0.0
@@ -143,6 +144,7 @@ def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *
         bar.close()
     summary.examples = sum(r["count"] for r in records)
     summary.failures = [f for r in records for f in r["failures"]]
+    summary.warnings = [w for r in records for w in r.get("warnings", [])]
     if not summary.broken_shards:
         header = manifest_header(plan, scans_root, hdri_root)
         if task_index is None:

@@ -33,7 +33,9 @@ def build_manifest(header: dict, records: list[dict]) -> dict:
     return {**{k: v for k, v in header.items() if k != "shard_names"},
             "inputs": {**header["inputs"], "scans": scans},
             "shards": shards, "num_examples": sum(s["count"] for s in shards),
-            "failures": [{k: f[k] for k in ("scan_id", "path", "reason", "examples")} for f in failures]}
+            "failures": [{k: f[k] for k in ("scan_id", "path", "reason", "examples")} for f in failures],
+            # Notes starting "warning:" (e.g. cleaning removed many faces): rendered, but worth a look.
+            "warnings": [w for name in header["shard_names"] for w in by_name[name].get("warnings", [])]}
 
 
 def write_manifest(out: Path, manifest: dict, name: str = MANIFEST) -> Path:

@@ -2,17 +2,19 @@
 
 trimesh reads what it can: an OBJ cut in the middle of a face record, or a binary PLY or GLB cut
 short by an interrupted copy, loads as a partial mesh without a word. These checks read only the
-file's own structure (OBJ records, the PLY header's counts, the GLB header and chunk lengths)
+file's own structure (OBJ records, the PLY header's counts, the GLB header and chunk lengths, a .gltf's buffers)
 and raise a ScanError naming the file, the line or byte count, and the reason. Written by hand
 because the readers the project uses do not refuse such files (trimesh 4 loaded the cut files of
 tests/test_mesh_files.py as partial meshes when this was written).
 """
 from __future__ import annotations
 
+import base64
 import json
 import re
 import struct
 from pathlib import Path
+from urllib.parse import unquote
 
 from .scan import ScanError
 
@@ -40,6 +42,8 @@ def check_mesh_file(path: Path) -> None:
         check_ply(path)
     elif suffix == ".glb":
         check_glb(path)
+    elif suffix == ".gltf":
+        check_gltf(path)
 
 
 def _numbers(fields: list[str]) -> bool:
@@ -150,10 +154,45 @@ def check_glb(path: Path) -> None:
         binary, _ = struct.unpack_from("<II", data, offset)
         if offset + 8 + binary > len(data):
             raise ScanError(path, "truncated: the binary chunk is longer than the file")
-    buffers = document.get("buffers", [])
+    sizes = [binary if "uri" not in buffer else _uri_size(path, k, buffer)
+             for k, buffer in enumerate(document.get("buffers", []))]
+    _check_buffer_views(path, document, sizes)
+
+
+def check_gltf(path: Path) -> None:
+    """A .gltf is whole JSON, every buffer (a file beside it or a data: URI) holds its byteLength,
+    and every bufferView lies inside its buffer."""
+    try:
+        document = json.loads(path.read_bytes())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise ScanError(path, f"malformed glTF: not JSON ({err}; a cut-off file?)") from None
+    sizes = [_uri_size(path, k, buffer) for k, buffer in enumerate(document.get("buffers", []))]
+    _check_buffer_views(path, document, sizes)
+
+
+def _uri_size(path: Path, k: int, buffer: dict) -> int:
+    """The bytes a buffer's uri really holds, checked against its byteLength."""
+    uri, declared = buffer.get("uri", ""), buffer.get("byteLength", 0)
+    if uri.startswith("data:"):
+        try:
+            size = len(base64.b64decode(uri.split(",", 1)[1], validate=True))
+        except (IndexError, ValueError):
+            raise ScanError(path, f"buffer {k}: malformed data: URI") from None
+        where = "its data: URI"
+    else:
+        target = path.parent / unquote(uri)
+        if not target.is_file():
+            raise ScanError(target, f"buffer {k} of {path.name} not found")
+        size, where = target.stat().st_size, target.name
+    if size < declared:
+        raise ScanError(path, f"truncated: buffer {k} ({where}) holds {size} bytes, its byteLength says {declared}")
+    return declared
+
+
+def _check_buffer_views(path: Path, document: dict, sizes: list[int]) -> None:
     for k, view in enumerate(document.get("bufferViews", [])):
-        buffer = buffers[view.get("buffer", 0)] if view.get("buffer", 0) < len(buffers) else {}
-        available = binary if "uri" not in buffer else buffer.get("byteLength", 0)
-        if view.get("byteOffset", 0) + view.get("byteLength", 0) > available:
-            raise ScanError(path, f"truncated: bufferView {k} ends at byte {view.get('byteOffset', 0) + view.get('byteLength', 0)}"
-                                  f" of a {available}-byte buffer")
+        index = view.get("buffer", 0)
+        available = sizes[index] if index < len(sizes) else 0
+        end = view.get("byteOffset", 0) + view.get("byteLength", 0)
+        if end > available:
+            raise ScanError(path, f"truncated: bufferView {k} ends at byte {end} of a {available}-byte buffer")

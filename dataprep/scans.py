@@ -4,7 +4,7 @@ Layout: every immediate subfolder of the scan root that holds a mesh (.obj, .ply
 .gltf) directly, or a sidecar naming one, is one scan named after the folder; a mesh file lying directly in the root is one scan
 named after the file's stem. Dots in names become '_' (WebDataset splits keys at the first
 dot). A folder may hold a `scan.toml` sidecar with the keys `mesh`, `albedo`, `up`, `facing`
-and `unit` (see `read_sidecar`); `up`, `facing` and `unit` are not applied here but carried in
+`unit` and `height_m` (see `read_sidecar`); `up`, `facing`, `unit` and `height_m` are not applied here but carried in
 `ScanSource` for `canonical.canonicalise`.
 
 Albedo, in order of precedence:
@@ -23,12 +23,16 @@ Colour encoding: 8-bit images and PLY/OBJ vertex colours are sRGB-encoded and de
 dropped (a note records when it was not opaque).
 
 Geometry is returned in the file's own frame: glTF node transforms are applied (trimesh's
-`Scene.dump`), skins and morph targets are not, so a skinned glTF mesh comes in its bind pose
-(the stored positions under the node transform). UVs follow the OBJ convention (v = 0 at the
-image's bottom row); trimesh flips glTF's v on load and splits vertices at UV seams.
+`Scene.dump`), except to skinned meshes, which their skin's joints place as glTF 2.0 says
+(`gltf_pose`; the mesh node's own transform and its parents' are ignored, so a rig whose
+armature node scales by 0.01 comes in at its stored size). The joints stand as their nodes
+say (no animation is played), which for the usual export is the bind pose; morph targets
+apply at their default weights. UVs follow the OBJ convention (v = 0 at the image's bottom
+row); trimesh flips glTF's v on load and splits vertices at UV seams.
 """
 from __future__ import annotations
 
+import io
 import json
 import re
 import struct
@@ -41,8 +45,9 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from .canonical import AXES, UNITS, rotation_to_canonical
+from .canonical import AXES, EXPLICIT_RANGE_M, UNITS, rotation_to_canonical
 from .colour import decode_8bit_srgb, linear_to_srgb, srgb_to_linear
+from .gltf_pose import posed_gltf
 from .mesh_files import check_mesh_file, glb_document
 from .scan import Scan, ScanError
 
@@ -51,7 +56,7 @@ IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".tga", ".webp")
 ALBEDO_WORDS = ("albedo", "diffuse", "basecolor", "base_color", "_dif", "_texture")
 TEXTURE_DIRS = ("tex", "textures")
 SIDECAR = "scan.toml"
-SIDECAR_KEYS = ("mesh", "albedo", "up", "facing", "unit")
+SIDECAR_KEYS = ("mesh", "albedo", "up", "facing", "unit", "height_m")
 
 
 @dataclass(frozen=True)
@@ -67,6 +72,7 @@ class ScanSource:
     up: str = "+y"
     facing: str = "+z"
     unit: str = "auto"
+    height_m: float | None = None   # the scan's height along `up` in metres, for scans without a usable unit
     sidecar: Path | None = None
     texture_prefix: str = ""      # loose textures must start with this (a mesh loose in the root)
     problem: ScanError | None = None
@@ -74,7 +80,7 @@ class ScanSource:
     @property
     def frame(self) -> dict:
         """Keyword arguments for `canonical.canonicalise`."""
-        return {"up": self.up, "facing": self.facing, "unit": self.unit}
+        return {"up": self.up, "facing": self.facing, "unit": self.unit, "height_m": self.height_m}
 
 
 def scan_id_for(name: str) -> str:
@@ -91,12 +97,19 @@ def read_sidecar(path: Path) -> dict:
         raise ScanError(path, f"not valid TOML: {err}") from None
     allowed = {"mesh": None, "albedo": None, "up": AXES, "facing": AXES, "unit": ("auto", *UNITS)}
     for key, value in data.items():
-        if key not in allowed:
+        if key not in allowed and key != "height_m":
             raise ScanError(path, f"unknown key {key!r} (allowed: {', '.join(SIDECAR_KEYS)})")
+        if key == "height_m":
+            low, high = EXPLICIT_RANGE_M
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
+                raise ScanError(path, f"key 'height_m': {value!r} is not a height in metres in [{low}, {high}]")
+            continue
         choices = allowed[key]
         if not isinstance(value, str) or not value or (choices is not None and value not in choices):
             want = "a file name" if choices is None else "one of " + ", ".join(choices)
             raise ScanError(path, f"key {key!r}: {value!r} is not {want}")
+    if "height_m" in data and data.get("unit", "auto") != "auto":
+        raise ScanError(path, "keys 'unit' and 'height_m' both set the scan's size; keep one")
     try:
         rotation_to_canonical(data.get("up", "+y"), data.get("facing", "+z"))
     except ValueError as err:
@@ -130,6 +143,7 @@ def _folder_source(folder: Path, mesh: Path | None = None) -> ScanSource:
                       albedo=folder / settings["albedo"] if "albedo" in settings else None,
                       up=settings.get("up", "+y"), facing=settings.get("facing", "+z"),
                       unit=settings.get("unit", "auto"),
+                      height_m=float(settings["height_m"]) if "height_m" in settings else None,
                       sidecar=sidecar if sidecar.is_file() else None)
 
 
@@ -208,9 +222,14 @@ def load_scan(source: ScanSource) -> Scan:
 
 
 def _read_parts(path: Path, fmt: str) -> list[trimesh.Trimesh]:
+    # trimesh ignores skins and morph targets: hand it the file with those meshes posed.
+    posed = posed_gltf(path) if fmt in ("glb", "gltf") else None
     try:
         # process=False: merging vertices would weld UV seams and reorder what the file says.
-        scene = trimesh.load_scene(str(path), file_type=fmt, process=False)
+        # The resolver finds a .gltf's external buffers and images beside the file.
+        source = str(path) if posed is None else io.BytesIO(posed)
+        scene = trimesh.load_scene(source, file_type=fmt, process=False,
+                                   resolver=trimesh.resolvers.FilePathResolver(path))
         parts = [g for g in scene.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
     except Exception as err:      # trimesh raises anything from ValueError to KeyError
         raise ScanError(path, f"cannot read mesh ({type(err).__name__}: {err})") from None

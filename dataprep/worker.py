@@ -17,7 +17,7 @@ from pathlib import Path
 from . import shards
 from .cameras import framed_camera
 from .canonical import canonicalise
-from .clean import clean_scan
+from .clean import WARNING, clean_scan
 from .example import Lighting, render_example
 from .exr import encode_example, exr_threads
 from .hdri import Environment, load_environment
@@ -124,7 +124,7 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
     out = Path(out)
     (out / RECORDS_DIR).mkdir(parents=True, exist_ok=True)
     shards.remove_partials(out, shard.name)
-    timings, members, failures, checksums = Timings(), {}, [], {}
+    timings, members, failures, checksums, warnings = Timings(), {}, [], {}, []
     cache = _HdriCache(hdris)
     job_fingerprint = job.fingerprint()
     unfinished = collections.deque()  # (task, source, Future) in task order
@@ -146,6 +146,8 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
             try:
                 scan = timings.measure("load", _prepare, job, source)
                 checksums[scan_id] = _input_checksums(source, scans_root)
+                warnings += [{"scan_id": scan_id, "path": _relative(scan.source, scans_root), "warning": note}
+                             for note in scan.notes if note.startswith(WARNING)]
                 # Once per scan, for the scene and every view's points alike.
                 normals = timings.measure("load", vertex_normals, scan.vertices, scan.faces)
             except Exception as error:  # noqa: BLE001 - any failure of one scan is recorded, not fatal
@@ -185,7 +187,7 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
     sha, size = timings.measure("write", shards.write_shard, tar, members)
     record = {"shard": shard.name, "index": shard.index, "plan_fingerprint": plan_fingerprint,
               "examples": sorted(members), "count": len(members), "sha256": sha, "bytes": size,
-              "failures": failures, "inputs": checksums,
+              "failures": failures, "warnings": warnings, "inputs": checksums,
               "seconds": {stage: sum(timings.seconds.get(p, 0.0) for p in passes) for stage, passes in STAGES.items()},
               "passes": dict(timings.seconds)}
     shards.write_json_atomic(record_path(out, shard.name), record)

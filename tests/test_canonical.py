@@ -103,3 +103,42 @@ def test_cesium_man_canonical_height():
     extent = out.vertices.max(axis=0) - out.vertices.min(axis=0)
     assert extent[1] == pytest.approx(1.5, rel=0.03)
     np.testing.assert_allclose(out.vertices.min(axis=0) + out.vertices.max(axis=0), 0, atol=1e-9)
+
+
+def test_height_m_sizes_a_unitless_scan(tmp_path):
+    # A head scan 8 file units tall fits no unit (issue 14): refused under auto, sized by height_m.
+    head = box_scan((-2, 0, -3), (2, 8, 3))
+    with pytest.raises(ScanError, match="absurd scale"):
+        canonicalise(head)
+    out = canonicalise(head, height_m=0.25)
+    extent = out.vertices.max(axis=0) - out.vertices.min(axis=0)
+    np.testing.assert_allclose(extent, np.array([4, 8, 6]) * 0.25 / 8, atol=1e-12)
+    np.testing.assert_allclose(out.transform[:3, :3], np.eye(3) * 0.25 / 8, atol=1e-15)  # recorded
+    np.testing.assert_allclose([apply(out.transform, v) for v in head.vertices], out.vertices, atol=1e-12)
+    assert "height_m 0.25 (sidecar)" in out.notes[-1]
+    # A job-wide target height still wins: it rescales every scan to exactly that height.
+    tall = canonicalise(head, height_m=0.25, target_height=1.0).vertices
+    assert tall[:, 1].max() - tall[:, 1].min() == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="not both"):
+        canonicalise(head, unit="cm", height_m=0.25)
+
+
+def test_height_m_through_the_sidecar(tmp_path):
+    from dataprep.scans import load_scan, source_for_path
+
+    folder = tmp_path / "head"
+    folder.mkdir()
+    box = trimesh.creation.box(bounds=[(-2, 0, -3), (2, 8, 3)])
+    box.visual.vertex_colors = np.tile([200, 150, 120, 255], (8, 1))
+    box.export(folder / "head.ply")
+    (folder / "scan.toml").write_text("height_m = 0.24\n")
+    source = source_for_path(folder)
+    assert source.frame["height_m"] == 0.24
+    out = canonicalise(load_scan(source), **source.frame)
+    assert out.vertices[:, 1].max() - out.vertices[:, 1].min() == pytest.approx(0.24)
+    for text, reason in (('height_m = "tall"', "key 'height_m'"), ("height_m = 9.0", r"\[0.05, 5"),
+                         ("height_m = true", "key 'height_m'"),
+                         ('height_m = 0.24\nunit = "cm"', "'unit' and 'height_m'")):
+        (folder / "scan.toml").write_text(text + "\n")
+        with pytest.raises(ScanError, match=reason):
+            load_scan(source_for_path(folder))

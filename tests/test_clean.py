@@ -57,7 +57,8 @@ def test_clean_counts_and_keeps_uv_seams():
     scan = seam_scan()
     cleaned = clean_scan(scan)
     assert "merged 1 duplicate vertices, removed 2 degenerate faces, 2 duplicate faces, " \
-           "2 unreferenced vertices" in cleaned.notes[-1]
+           "2 unreferenced vertices" in cleaned.notes[-2]
+    assert cleaned.notes[-1] == "warning: cleaning removed 4 of 9 faces (44.4%: 2 degenerate, 2 duplicate)"
     assert len(cleaned.faces) == 5 and len(cleaned.vertices) == 8
     assert corners(cleaned.vertices, cleaned.uv, cleaned.faces) == corners(scan.vertices, scan.uv, KEPT)
     at_seam = cleaned.uv[np.all(cleaned.vertices == (1, 0, 0), axis=1)]
@@ -154,3 +155,17 @@ def test_decimate_real_spot():
     assert (out.uv.min(axis=0) >= scan.uv.min(axis=0) - 1e-6).all()
     assert (out.uv.max(axis=0) <= scan.uv.max(axis=0) + 1e-6).all()
     assert out.texture is scan.texture
+
+
+def test_cleaning_warns_only_when_it_removes_more_than_one_percent():
+    sphere = trimesh.creation.icosphere(subdivisions=3)          # 1280 faces
+    faces = np.asarray(sphere.faces)
+
+    def cleaned_notes(extra: int) -> list[str]:
+        doubled = np.concatenate([faces, faces[:extra]])          # `extra` duplicate faces
+        scan = Scan("s", Path("s.ply"), np.asarray(sphere.vertices), doubled,
+                    vertex_colors=np.ones((len(sphere.vertices), 3), np.float32))
+        return [n for n in clean_scan(scan).notes if n.startswith("warning:")]
+
+    assert cleaned_notes(12) == []                                # 12 of 1292: 0.93%
+    assert cleaned_notes(14) == ["warning: cleaning removed 14 of 1294 faces (1.1%: 0 degenerate, 14 duplicate)"]

@@ -124,3 +124,25 @@ def test_a_copy_of_a_real_asset_cut_short(tmp_path):
     check_mesh_file(tmp_path / "whole.glb")
     with pytest.raises(ScanError, match=r"CesiumMan\.glb: truncated"):
         load_scan_path(tmp_path / "CesiumMan")
+
+
+def test_a_gltf_with_a_cut_or_missing_external_buffer(tmp_path):
+    files = trimesh.Scene(ball()).export(file_type="gltf")      # model.gltf + gltf_buffer_k.bin
+    folder = tmp_path / "ball"
+    folder.mkdir()
+    for name, data in files.items():
+        (folder / name).write_bytes(data)
+    assert len(load_scan_path(folder).faces) == len(ball().faces)    # whole: loads
+    first = json.loads(files["model.gltf"])["buffers"][0]["uri"]
+    (folder / first).write_bytes(files[first][: len(files[first]) // 2])
+    # trimesh fails on it with a bare AssertionError; the check names the buffer and the sizes.
+    with pytest.raises(ScanError, match=rf"model\.gltf: truncated: buffer 0 \({first}\) holds \d+ bytes, "
+                                        rf"its byteLength says {len(files[first])}"):
+        load_scan_path(folder)
+    (folder / first).unlink()
+    with pytest.raises(ScanError, match=rf"{first}: buffer 0 of model\.gltf not found"):
+        load_scan_path(folder)
+    (folder / first).write_bytes(files[first])
+    (folder / "model.gltf").write_bytes(files["model.gltf"][:-40])
+    with pytest.raises(ScanError, match=r"model\.gltf: malformed glTF: not JSON"):
+        load_scan_path(folder)

@@ -206,7 +206,7 @@ def test_discovery_names_sorting_and_problems(tmp_path):
         load_scan(sources[0])
     assert sources[2].mesh == tmp_path / "c.v2.obj" and sources[2].problem is None
     assert sources[3].mesh.name == "other.obj"
-    assert sources[3].frame == {"up": "+z", "facing": "-y", "unit": "cm"}
+    assert sources[3].frame == {"up": "+z", "facing": "-y", "unit": "cm", "height_m": None}
 
 
 def test_shared_scan_id_fails_both(tmp_path):
@@ -346,7 +346,7 @@ def test_mesh_file_in_its_own_folder_is_that_folders_scan(tmp_path):
     (tmp_path / "p.1" / "scan.toml").write_text('up = "+z"\nfacing = "-y"\n')
     scan = load_scan_path(tmp_path / "p.1" / "quad.obj")
     assert scan.scan_id == "p_1"
-    assert source_for_path(tmp_path / "p.1" / "quad.obj").frame == {"up": "+z", "facing": "-y", "unit": "auto"}
+    assert source_for_path(tmp_path / "p.1" / "quad.obj").frame == {"up": "+z", "facing": "-y", "unit": "auto", "height_m": None}
 
 
 def test_obj_vertex_colours_with_uvs_but_no_texture(tmp_path):
