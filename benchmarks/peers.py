@@ -30,9 +30,10 @@ import numpy as np
 
 from dataprep.example import Lighting, render_example
 from dataprep.hdri import load_environment
+from dataprep.normals import shading_normals
 from dataprep.observe import observe
 from dataprep.points import texture_lookup
-from dataprep.scene import bounding_sphere, build_scene, vertex_normals
+from dataprep.scene import bounding_sphere, build_scene
 from dataprep.shade import shade
 from dataprep.timing import Timings
 from dataprep.variant import mitsuba
@@ -50,8 +51,10 @@ TARGET_SPEEDUP = 3.5
 def write_job(tmp: Path, scan, camera, environment, rotation_deg: float, scale: float, spp: int,
               seeds: list[int], passes: bool, name: str, constant_radiance: float | None = None) -> Path:
     """The job for cycles_render.py: our scene as arrays, so Blender gets exactly what Mitsuba gets."""
-    arrays = {"vertices": scan.vertices, "faces": scan.faces,
-              "normals": vertex_normals(scan.vertices, scan.faces)}  # our shading normals
+    # Our shading normals on our crease-split mesh (dataprep/normals.py), as Mitsuba gets them.
+    normals = shading_normals(scan.vertices, scan.faces)
+    scan = normals.split(scan)
+    arrays = {"vertices": scan.vertices, "faces": scan.faces, "normals": normals.normals}
     if scan.texture is not None:
         arrays["uv"] = scan.uv
         np.save(tmp / "texture.npy", np.asarray(scan.texture, np.float32))
@@ -114,7 +117,7 @@ class EmbreeMaps:
             raise RuntimeError("trimesh has no embreex: .venv/bin/pip install embreex (or -e '.[bench]')")
         self.scan = scan
         self.mesh = trimesh.Trimesh(scan.vertices, scan.faces, process=False)  # keep our vertex order
-        self.normals = vertex_normals(scan.vertices, scan.faces)
+        self.shading = shading_normals(scan.vertices, scan.faces)
         self.centre, self.radius = bounding_sphere(scan.vertices)
 
     def build(self) -> float:
@@ -130,7 +133,7 @@ class EmbreeMaps:
                                                          return_locations=True)
         bary = trimesh.triangles.points_to_barycentric(self.mesh.triangles[tri], position)
         corners = self.scan.faces[tri]
-        normal = np.einsum("nk,nkc->nc", bary, self.normals[corners])
+        normal = np.einsum("nk,nkc->nc", bary, self.shading.normals[self.shading.faces[tri]])
         if self.scan.texture is not None:
             colour = texture_lookup(self.scan.texture, np.einsum("nk,nkc->nc", bary, self.scan.uv[corners]))
         else:

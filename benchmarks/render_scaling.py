@@ -30,8 +30,9 @@ from dataprep.clean import clean_scan
 from dataprep.example import Lighting, render_example
 from dataprep.hdri import load_environment
 from dataprep.jobs import load_job
+from dataprep.normals import shading_normals
 from dataprep.points import PointSampler
-from dataprep.scene import bounding_sphere, build_scene, vertex_normals
+from dataprep.scene import bounding_sphere, build_scene
 from dataprep.synth import write_synth_person
 from dataprep.timing import Timings
 from dataprep.views import prepare_scan
@@ -47,8 +48,9 @@ def view_passes(scan, environment, *, resolution=512, spp=64, margin=1.05, views
     _, radius = bounding_sphere(scan.vertices)
     camera = lambda k: framed_camera("perspective", resolution, (0, 0, 0), radius, yaw_deg=360.0 * k / views + 15.0,  # noqa: E731
                                      fov_deg=30.0, margin=margin)
-    scene = build_scene(scan, camera(0), environment)
-    sampler = PointSampler(scan, vertex_normals(scan.vertices, scan.faces))
+    normals = shading_normals(scan.vertices, scan.faces)
+    scene = build_scene(scan, camera(0), environment, normals=normals)
+    sampler = PointSampler(scan, normals)
     rows, coverage = [], []
     for k in range(views):
         timings = Timings()

@@ -17,8 +17,9 @@ Conventions:
 - Points are drawn in the scan's (canonical/world) frame, then mapped into the example's camera
   frame (OpenCV: +x right, +y down, +z forward, metres) by ``Camera.world_to_camera``; normals
   are rotated only. ``camera.camera_to_world`` takes them back.
-- Normals are the renderer's shading normals: the vertex normals of ``scene.vertex_normals``
-  interpolated with the barycentrics and renormalised, so they match the rendered normal maps.
+- Normals are the renderer's shading normals: the crease-split vertex normals of
+  ``normals.shading_normals`` (the same that ``scene.build_mesh`` gives Mitsuba), interpolated
+  over the same faces with the barycentrics and renormalised, so they match the rendered maps.
 - Albedo follows the renderer's filter: a texture is read with bilinear filtering at the
   interpolated UV, texel centres at (u W - 0.5, (1 - v) H - 0.5) in (column, row) with row 0 the
   image's top row (``Scan.uv`` has v = 0 at the bottom) and repeat wrapping, which is what
@@ -44,8 +45,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .cameras import Camera
+from .normals import ShadingNormals, shading_normals
 from .scan import Scan
-from .scene import vertex_normals
 
 # The arrays of one example's point samples: (name, dtype, shape, meaning). Ns = surface count,
 # Nn = near count = len(sigmas_m) * near_per_sigma + uniform, ordered by kind (sigma 0 first,
@@ -178,7 +179,7 @@ class _Surface:
     faces: np.ndarray           # (F, 3) int64
     cumulative_area: np.ndarray  # (F,) float64, cumulative face areas
     face_unit: np.ndarray       # (F, 3) geometric unit normals (fallback for cancelling normals)
-    normals: np.ndarray | None = field(default=None)  # (V, 3) shading vertex normals
+    shading: ShadingNormals | None = field(default=None)  # crease-split shading normals
 
     @classmethod
     def of(cls, scan: Scan) -> "_Surface":
@@ -209,9 +210,10 @@ class _Surface:
         return face, bary, points
 
     def shading_normal(self, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
-        if self.normals is None:
-            self.normals = vertex_normals(self.vertices, self.faces)
-        n = np.einsum("nk,nkc->nc", bary, self.normals[self.faces[face]])
+        if self.shading is None:
+            self.shading = shading_normals(self.vertices, self.faces)
+        # The split mesh's faces: same order and positions as ours, with the normals Mitsuba gets.
+        n = np.einsum("nk,nkc->nc", bary, self.shading.normals[self.shading.faces[face]])
         length = np.linalg.norm(n, axis=1, keepdims=True)
         # Vertex normals that (almost) cancel inside a face: fall back to the face's own normal.
         return np.where(length > 1e-8, n / np.maximum(length, 1e-300), self.face_unit[face])
@@ -225,7 +227,7 @@ class PointSampler:
     (docs/performance.md). Results are bit-identical to building them per call.
     """
 
-    def __init__(self, scan: Scan, normals: np.ndarray | None = None):
+    def __init__(self, scan: Scan, normals: ShadingNormals | None = None):
         import igl
 
         if not scan.has_albedo:
@@ -233,10 +235,9 @@ class PointSampler:
         self.scan = scan
         self.surface = _Surface.of(scan)
         if normals is not None:
-            normals = np.asarray(normals, np.float64)
-            if normals.shape != self.surface.vertices.shape:
-                raise ValueError(f"normals have shape {normals.shape}, expected {self.surface.vertices.shape}")
-            self.surface.normals = normals
+            if not normals.fits(self.surface.faces):
+                raise ValueError(f"normals were computed for another mesh than scan {scan.scan_id}")
+            self.surface.shading = normals
         self.nearest = igl.AABB()
         self.nearest.init(self.surface.vertices, self.surface.faces)
         self.winding = igl.FastWindingNumberBVH()
@@ -290,13 +291,12 @@ class PointSampler:
 
 
 def sample_points(scan: Scan, camera: Camera, settings: PointSettings, seed: int, *,
-                  normals: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                  normals: ShadingNormals | None = None) -> dict[str, np.ndarray]:
     """The point samples of one example (see ``POINT_ARRAYS``), in ``camera``'s frame.
 
     Deterministic in (scan, camera, settings, seed): all randomness comes from
     ``np.random.default_rng(seed)``. ``normals`` may pass in
-    ``scene.vertex_normals(scan.vertices, scan.faces)`` already computed for the scene (about a
-    third of the time on a 100k-face scan); it must be exactly that array. For many views of one
-    scan, keep a :class:`PointSampler` instead.
+    ``normals.shading_normals(scan.vertices, scan.faces)`` already computed for the scene; it is
+    checked against the scan's faces. For many views of one scan, keep a :class:`PointSampler`.
     """
     return PointSampler(scan, normals).sample(camera, settings, seed)  # sample() validates the settings

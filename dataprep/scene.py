@@ -12,52 +12,12 @@ import numpy as np
 
 from .cameras import Camera
 from .hdri import Environment
+from .normals import ShadingNormals, shading_normals
 from .scan import Scan
 from .variant import mitsuba
 
 # Mitsuba's sensor frame is +x left, +y up, +z forward; ours (OpenCV) is +x right, +y down.
 OPENCV_TO_MITSUBA_SENSOR = np.diag([-1.0, -1.0, 1.0, 1.0])
-
-
-CREASE_ANGLE_DEG = 60.0  # faces meeting at a sharper angle keep separate normals (a box stays flat)
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals, smoothed across UV seams but not across creases.
-
-    Vertices at equal positions (UV seams split them) share the normals of each other's faces
-    when those faces are within CREASE_ANGLE_DEG of the vertex's own faces, so seams do not show
-    in shading while the duplicated corners of a box keep flat faces.
-
-    Computed here in numpy (sequential np.add.at) rather than by Mitsuba, whose parallel
-    accumulation is not bit-identical from run to run (DESIGN.md), so renders are reproducible.
-    """
-    vertices = np.asarray(vertices, np.float64)
-    faces = np.asarray(faces, np.int64)
-    tri = vertices[faces]
-    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 x area
-    face_unit = face_n / np.maximum(np.linalg.norm(face_n, axis=1, keepdims=True), 1e-300)
-    corner_vertex, corner_face = faces.ravel(), np.repeat(np.arange(len(faces)), 3)
-    own = np.zeros_like(vertices)
-    np.add.at(own, corner_vertex, face_n[corner_face])
-    own /= np.maximum(np.linalg.norm(own, axis=1, keepdims=True), 1e-300)
-
-    _, group = np.unique(vertices, axis=0, return_inverse=True)
-    group = group.ravel()
-    # Pair every vertex with every face corner of its position group (usually just its own).
-    order = np.argsort(group[corner_vertex], kind="stable")
-    corner_group = group[corner_vertex][order]
-    start = np.searchsorted(corner_group, np.arange(group.max() + 1), side="left")
-    count = np.searchsorted(corner_group, np.arange(group.max() + 1), side="right") - start
-    per_vertex = count[group]
-    pair_vertex = np.repeat(np.arange(len(vertices)), per_vertex)
-    offsets = np.arange(per_vertex.sum()) - np.repeat(np.cumsum(per_vertex) - per_vertex, per_vertex)
-    pair_face = corner_face[order][np.repeat(start[group], per_vertex) + offsets]
-    keep = (face_unit[pair_face] * own[pair_vertex]).sum(axis=1) > np.cos(np.radians(CREASE_ANGLE_DEG))
-    acc = np.zeros_like(vertices)
-    np.add.at(acc, pair_vertex[keep], face_n[pair_face[keep]])
-    length = np.linalg.norm(acc, axis=1, keepdims=True)
-    return np.where(length > 0, acc / np.maximum(length, 1e-300), np.array([0.0, 0.0, 1.0]))
 
 
 def _albedo_texture(mi, scan: Scan) -> dict:
@@ -70,8 +30,13 @@ def _albedo_texture(mi, scan: Scan) -> dict:
     raise ValueError(f"scan {scan.scan_id} has no albedo")
 
 
-def build_mesh(mi, scan: Scan):
-    """The scan as a Mitsuba mesh built from arrays (no file loader, so no hidden v-flip)."""
+def build_mesh(mi, scan: Scan, normals: ShadingNormals | None = None):
+    """The scan as a Mitsuba mesh built from arrays (no file loader, so no hidden v-flip), its
+    vertices split at creases for its shading normals (``normals``: ``shading_normals`` of this
+    scan, computed here when not given; dataprep/normals.py)."""
+    if normals is None:
+        normals = shading_normals(scan.vertices, scan.faces)
+    scan = normals.split(scan)
     props = mi.Properties()
     props["bsdf"] = mi.load_dict({"type": "diffuse", "reflectance": _albedo_texture(mi, scan)})
     has_uv = scan.uv is not None
@@ -80,7 +45,7 @@ def build_mesh(mi, scan: Scan):
     params = mi.traverse(mesh)
     params["vertex_positions"] = mi.Float(np.asarray(scan.vertices, np.float32).ravel())
     params["faces"] = mi.UInt32(np.asarray(scan.faces, np.uint32).ravel())
-    params["vertex_normals"] = mi.Float(vertex_normals(scan.vertices, scan.faces).astype(np.float32).ravel())
+    params["vertex_normals"] = mi.Float(normals.normals.astype(np.float32).ravel())
     if has_uv:
         # Mitsuba's texture lookups put v = 0 at the image's top row; ours (OBJ) at the bottom.
         uv = np.column_stack([scan.uv[:, 0], 1.0 - scan.uv[:, 1]])
@@ -178,9 +143,11 @@ class RenderScene:
 
 
 def build_scene(scan: Scan, camera: Camera, environment: Environment | None = None, *,
-                max_depth: int = 8, constant_radiance: float | None = None, sampler: str | None = None) -> RenderScene:
+                max_depth: int = 8, constant_radiance: float | None = None, sampler: str | None = None,
+                normals: ShadingNormals | None = None) -> RenderScene:
     """One scan, one camera model/resolution, and either an HDRI or a constant environment;
-    ``sampler`` is the shaded RGB's (dataprep.shade.SAMPLERS; default DEFAULT_SAMPLER)."""
+    ``sampler`` is the shaded RGB's (dataprep.shade.SAMPLERS; default DEFAULT_SAMPLER);
+    ``normals`` the scan's ``shading_normals`` when already computed (see ``build_mesh``)."""
     from .shade import DEFAULT_SAMPLER, SAMPLERS
 
     sampler = sampler or DEFAULT_SAMPLER
@@ -194,7 +161,7 @@ def build_scene(scan: Scan, camera: Camera, environment: Environment | None = No
     if camera.model == "perspective":
         sensor["fov_axis"] = "x"
         sensor["fov"] = 45.0  # replaced by set_camera
-    scene = {"type": "scene", "scan": build_mesh(mi, scan), "sensor": sensor,
+    scene = {"type": "scene", "scan": build_mesh(mi, scan, normals), "sensor": sensor,
              # hide_emitters: camera rays that miss return 0 radiance and 0 alpha (masked background).
              "integrator": {"type": "path", "max_depth": max_depth, "hide_emitters": True}}
     if environment is not None:

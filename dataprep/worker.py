@@ -22,11 +22,12 @@ from .example import Lighting, render_example
 from .exr import encode_example, exr_threads
 from .hdri import Environment, load_environment
 from .jobs import JobSpec
+from .normals import shading_normals
 from .plan import ExampleTask, ShardTask
 from .points import PointSampler
 from .scan import ScanError
 from .scans import ScanSource, load_scan
-from .scene import bounding_sphere, build_scene, vertex_normals
+from .scene import bounding_sphere, build_scene
 from .timing import Timings
 from .variant import mitsuba
 
@@ -149,7 +150,7 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
                 warnings += [{"scan_id": scan_id, "path": _relative(scan.source, scans_root), "warning": note}
                              for note in scan.notes if note.startswith(WARNING)]
                 # Once per scan, for the scene and every view's points alike.
-                normals = timings.measure("load", vertex_normals, scan.vertices, scan.faces)
+                normals = timings.measure("load", shading_normals, scan.vertices, scan.faces)
             except Exception as error:  # noqa: BLE001 - any failure of one scan is recorded, not fatal
                 collect(0)  # keeps failures in task order
                 failures.append(_failure(source, source.mesh or source.folder, error, [t.key for t in tasks]))
@@ -164,7 +165,7 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
                     if scene is None:
                         scene = timings.measure("load", build_scene, scan, camera, environment,
                                                 max_depth=job.render.max_depth, sampler=job.render.sampler,
-                                                constant_radiance=None if environment else 1.0)
+                                                constant_radiance=None if environment else 1.0, normals=normals)
                     if environment is not None:
                         scene.set_environment_map(environment)
                     layers, meta = render_example(scene, scan, environment, camera,

@@ -307,7 +307,7 @@ def test_deterministic_in_the_seed():
 
 
 def test_zero_counts_and_precomputed_normals():
-    from dataprep.scene import vertex_normals
+    from dataprep.normals import shading_normals
 
     scan, camera = _sphere_scan(), _camera()
     out = sample_points(scan, camera, PointSettings(surface=0, near_per_sigma=0, uniform=0), seed=0)
@@ -315,8 +315,11 @@ def test_zero_counts_and_precomputed_normals():
     assert out["near_inside"].shape == (0,) and out["near_kind"].dtype == np.uint8
     settings = PointSettings(surface=200, near_per_sigma=10, uniform=10)
     a = sample_points(scan, camera, settings, seed=1)
-    b = sample_points(scan, camera, settings, seed=1, normals=vertex_normals(scan.vertices, scan.faces))
+    b = sample_points(scan, camera, settings, seed=1, normals=shading_normals(scan.vertices, scan.faces))
     assert all(np.array_equal(a[k], b[k]) for k in a)
+    other = _sphere_scan(subdivisions=3)
+    with pytest.raises(ValueError, match="another mesh"):
+        sample_points(scan, camera, settings, seed=1, normals=shading_normals(other.vertices, other.faces))
 
 
 @pytest.mark.parametrize("field, value", [("surface", -1), ("near_per_sigma", -5), ("uniform", -1),
