@@ -27,6 +27,7 @@ run peers
 run loader
 run training --keep "$OUT/train"
 run denormals
+run watertight
 run sampling_strategies --checkpoint "$OUT/train/run_2threads/checkpoint.pt" --shards "$OUT/train/dataset" \
     --key synth_person_v000 --steps 100
 echo "== targets"

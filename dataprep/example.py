@@ -73,7 +73,9 @@ def render_example(rs: RenderScene, scan: Scan, environment: Environment | None,
         "seed": int(seed),
         "render": {"spp": int(spp), "sampler": rs.sampler, "integrator": "path", "hide_emitters": True, "rfilter": "box",
                    "geometry_maps": "one ray through each pixel centre; back = reversed ray from beyond "
-                                    "the bounding sphere (inverted z-buffer)"},
+                                    "the bounding sphere (inverted z-buffer); pixels whose rays may have "
+                                    "slipped through a mesh edge traced again 1/1000 px off centre "
+                                    "(docs/format.md)"},
         "background": {layer.name: layer.background for layer in schema.LAYERS},
         "software": software_versions(),
     }
