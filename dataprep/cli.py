@@ -72,6 +72,9 @@ def _report(out: Path, timings, n: int) -> None:
     print(json.dumps({"out": str(out), "views": n, "seconds_per_call": per_call}, indent=1))
 
 
+SHOWN = 20  # skipped inputs listed one by one; the rest are counted (all are in the manifest)
+
+
 def _render(args) -> int:
     from .execute import run_job
     from .jobs import JobSpec, load_job
@@ -83,13 +86,23 @@ def _render(args) -> int:
     job = load_job(args.job) if args.job else JobSpec()
     summary = run_job(job, args.scans, args.hdri, args.out, workers=args.workers,
                       recycle_after_scans=args.recycle_after_scans, ray_address=args.ray,
-                      task_index=args.task_index, num_tasks=args.num_tasks, progress=not args.no_progress)
+                      task_index=args.task_index, num_tasks=args.num_tasks, progress=not args.no_progress,
+                      rerender_changed=args.rerender_changed)
     print(json.dumps({
         "out": str(args.out), "manifest": str(summary.manifest) if summary.manifest else None,
         "examples": summary.examples, "rendered_shards": summary.rendered_shards,
         "skipped_shards": summary.skipped_shards, "failures": len(summary.failures),
-        "warnings": len(summary.warnings), "broken_shards": summary.broken_shards, "wall_seconds": round(summary.wall_seconds, 2),
+        "warnings": len(summary.warnings), "refused_hdris": len(summary.refused_hdris),
+        "skipped_inputs": len(summary.skipped_inputs), "rerendered_shards": summary.rerendered_shards,
+        "broken_shards": summary.broken_shards, "wall_seconds": round(summary.wall_seconds, 2),
         "seconds_per_stage": {k: round(v, 2) for k, v in summary.seconds.items()}}, indent=1))
+    for skip in summary.skipped_inputs[:SHOWN]:
+        print(f"dataprep: skipped {skip['kind']} {skip['path']}: {skip['reason']}", file=sys.stderr)
+    if len(summary.skipped_inputs) > SHOWN:
+        print(f"dataprep: ... {len(summary.skipped_inputs) - SHOWN} more skipped (manifest.json: inputs.skipped)",
+              file=sys.stderr)
+    for refused in summary.refused_hdris:
+        print(f"dataprep: warning: HDRI {refused['path']} left out: {refused['reason']}", file=sys.stderr)
     for warning in summary.warnings:
         print(f"dataprep: {warning['path']}: {warning['warning']}", file=sys.stderr)
     for failure in summary.failures:
@@ -185,6 +198,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--task-index", type=int, default=None, help="this slice of a batch array (0-based)")
     p.add_argument("--num-tasks", type=_positive_int, default=None, help="number of slices of the batch array")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--rerender-changed", action="store_true",
+                   help="re-render the finished shards whose inputs (scan files, HDRIs) changed since; "
+                        "without it a resume refuses them, naming the files")
 
     p = commands.add_parser("merge-manifests", help="join the slice manifests of a batch-array job")
     p.add_argument("out", type=Path)

@@ -18,17 +18,18 @@ import multiprocessing
 import os
 import signal
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from tqdm import tqdm
 
 from . import manifest as manifests
 from .example import software_versions
-from .hdri import discover_hdris, hdri_id
+from .hdri import hdri_id
+from .inputs import (HDRI_CHECKS, HdriCheck, Skipped, changed_inputs, check_hdris, hdri_failure, hdri_inventory,
+                     scan_inventory, write_hdri_checks)
 from .jobs import JobSpec
 from .plan import Plan, make_plan
-from .scans import discover_scans
 from .shards import file_sha256, write_json_atomic
 from .worker import STAGES, finished_record, render_shard
 
@@ -44,8 +45,11 @@ class Summary:
     examples: int = 0               # examples in the finished shards of this run's scope
     rendered_shards: int = 0        # shards rendered by this run
     skipped_shards: int = 0         # shards already finished on disk
-    failures: list = field(default_factory=list)
+    failures: list = field(default_factory=list)       # scans that could not be rendered (their examples are missing)
+    refused_hdris: list = field(default_factory=list)  # HDRIs left out of the plan (manifest failures, no examples)
     warnings: list = field(default_factory=list)       # {"scan_id", "path", "warning"} of the scope's scans
+    skipped_inputs: list = field(default_factory=list)  # {"kind", "path", "reason"}: entries not used
+    rerendered_shards: list = field(default_factory=list)  # names, re-rendered for changed inputs
     broken_shards: list = field(default_factory=list)  # shards whose worker died (no record)
     seconds: dict = field(default_factory=lambda: {stage: 0.0 for stage in STAGES})
     wall_seconds: float = 0.0
@@ -69,64 +73,111 @@ def _init_worker(threads: int) -> None:
     dr.set_thread_count(max(1, threads))
 
 
-def manifest_header(plan: Plan, scans_root: Path, hdri_root: Path | None) -> dict:
+def manifest_header(plan: Plan, scans_root: Path, hdri_root: Path | None, hdri_checks: list[HdriCheck] = (),
+                    skipped: list[Skipped] = ()) -> dict:
+    """Everything the manifest says besides the shards: job, plan, every input (used, refused as
+    ``input_failures``, skipped with its reason), software."""
+    sha = {c.path: c.sha256 for c in hdri_checks}
     return {
         "job": plan.job.to_dict(), "job_fingerprint": plan.job.fingerprint(),
         "plan_fingerprint": plan.fingerprint(),
         "inputs": {"scans_root": str(scans_root), "hdri_root": str(hdri_root) if hdri_root else None,
                    "scans": {s.scan_id: {"mesh": str(s.mesh.relative_to(scans_root)) if s.mesh else None}
                              for s in plan.scans},
-                   "hdris": {hdri_id(p): {"file": str(p.relative_to(hdri_root)), "sha256": file_sha256(p)}
-                             for p in plan.hdris}},
+                   "hdris": {hdri_id(p): {"file": str(p.relative_to(hdri_root)), "sha256": sha.get(p) or file_sha256(p)}
+                             for p in plan.hdris},
+                   "skipped": [asdict(s) for s in skipped]},
+        "input_failures": [hdri_failure(c, hdri_root) for c in hdri_checks if c.problem is not None],
         "shard_names": [s.name for s in plan.shards],
         "software": software_versions(),
     }
 
 
 def _claim(out: Path, plan: Plan) -> None:
-    """Refuse to mix two different jobs in one output folder."""
+    """Refuse to mix two different plans in one output folder, saying what differs."""
     path = out / JOB_FILE
     mine = {"job": plan.job.to_dict(), "plan_fingerprint": plan.fingerprint(), "shards": len(plan.shards),
-            "examples": plan.num_examples}
+            "examples": plan.num_examples, "scans": [s.scan_id for s in plan.scans],
+            "hdris": [hdri_id(p) for p in plan.hdris]}
     if path.is_file():
         theirs = json.loads(path.read_text())
         if theirs.get("plan_fingerprint") != mine["plan_fingerprint"]:
-            raise RenderError(f"{out} holds another job's dataset (plan {theirs.get('plan_fingerprint', '?')[:12]}, "
-                              f"this one is {mine['plan_fingerprint'][:12]}): use a new --out")
+            raise RenderError(f"{out} holds another plan's dataset (plan {theirs.get('plan_fingerprint', '?')[:12]}, "
+                              f"this one is {mine['plan_fingerprint'][:12]}): {_plan_difference(theirs, mine)}; "
+                              "use a new --out")
         return
     write_json_atomic(path, mine)
 
 
+def _plan_difference(theirs: dict, mine: dict) -> str:
+    if theirs.get("job") != mine["job"]:
+        keys = sorted({k for k in {**theirs.get("job", {}), **mine["job"]}
+                       if theirs.get("job", {}).get(k) != mine["job"].get(k)})
+        return f"the job differs (sections {', '.join(keys)})"
+    parts = []
+    for kind in ("scans", "hdris"):
+        if kind not in theirs:
+            return "same job; that folder was planned by an older dataprep (before 2026-12-15 hdri = \"cycle\" " \
+                   "used the view index), or its inputs differ"
+        added, removed = sorted(set(mine[kind]) - set(theirs[kind])), sorted(set(theirs[kind]) - set(mine[kind]))
+        for word, ids in (("added", added), ("gone", removed)):
+            if ids:
+                parts.append(f"{kind} {word}: {', '.join(ids[:5])}{' ...' if len(ids) > 5 else ''} ({len(ids)})")
+    # A refused HDRI or scan is "gone" here: it is in the manifest's failures, not in the plan.
+    return "; ".join(parts) or "same job and inputs, different planning rules (another dataprep version)"
+
+
 def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *, workers: int = 1,
             recycle_after_scans: int = 16, ray_address: str | None = None, task_index: int | None = None,
-            num_tasks: int | None = None, progress: bool = True) -> Summary:
+            num_tasks: int | None = None, progress: bool = True, rerender_changed: bool = False) -> Summary:
     start = time.perf_counter()
     scans_root = Path(scans_root).resolve()
     hdri_root = Path(hdri_root).resolve() if hdri_root else None
     out = Path(out)
-    hdris = discover_hdris(hdri_root) if hdri_root else []
-    if hdri_root and not hdris:
-        raise RenderError(f"{hdri_root}: no .exr or .hdr files (leave out --hdri for a uniform white environment)")
     from .variant import mitsuba
     mitsuba()  # an unusable variant is refused here, before any shard is planned or recorded
-    plan = make_plan(job, discover_scans(scans_root), hdris)
+    sources_found, skipped = scan_inventory(scans_root)
+    checks = []
+    if hdri_root:
+        candidates, skipped_hdris = hdri_inventory(hdri_root)
+        skipped += skipped_hdris
+        if not candidates:
+            raise RenderError(f"{hdri_root}: no .exr or .hdr files (leave out --hdri for a uniform white environment)")
+        checks = check_hdris(candidates, out / HDRI_CHECKS)
+        if all(c.problem is not None for c in checks):
+            first = checks[0]
+            raise RenderError(f"{hdri_root}: no usable HDRI: all {len(checks)} refused "
+                              f"(e.g. {first.key(hdri_root)}: {first.problem})")
+    plan = make_plan(job, sources_found, [c.path for c in checks if c.problem is None])
     if not plan.shards:
-        raise RenderError(f"{scans_root}: no scans found")
+        raise RenderError(f"{scans_root}: no scans found" + (f" ({len(skipped)} entries skipped, e.g. "
+                                                             f"{skipped[0].path}: {skipped[0].reason})" if skipped else ""))
     out.mkdir(parents=True, exist_ok=True)
     _claim(out, plan)
+    if checks:
+        write_hdri_checks(checks, out / HDRI_CHECKS)
     fingerprint = plan.fingerprint()
     scope = plan.shards if task_index is None else plan.slice(task_index, num_tasks)
-    summary = Summary()
-    records, todo = [], []
+    summary = Summary(skipped_inputs=[asdict(s) for s in skipped])
+    sources = {s.scan_id: s for s in plan.scans}
+    hdri_paths = {hdri_id(p): p for p in plan.hdris}
+    records, todo, changed = [], [], {}
     for shard in scope:
         record = finished_record(out, shard, fingerprint)
+        if record is not None:
+            changes = changed_inputs(record, sources, scans_root, hdri_paths, hdri_root)
+            if changes:
+                changed[shard.name] = changes
+                if rerender_changed:
+                    record = None
         if record is None:
             todo.append(shard)
         else:
             records.append(record)
+    if changed and not rerender_changed:
+        raise RenderError(_changed_message(changed))
+    summary.rerendered_shards = sorted(changed)
     summary.skipped_shards = len(records)
-    sources = {s.scan_id: s for s in plan.scans}
-    hdri_paths = {hdri_id(p): p for p in plan.hdris}
     args = (sources, hdri_paths, scans_root, hdri_root, out, fingerprint)
     bar = tqdm(total=sum(len(s.examples) for s in scope), initial=sum(r["count"] for r in records),
                unit="ex", desc=f"render {out.name}", disable=not progress, smoothing=0.1)
@@ -143,10 +194,11 @@ def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *
     finally:
         bar.close()
     summary.examples = sum(r["count"] for r in records)
+    header = manifest_header(plan, scans_root, hdri_root, checks, skipped)
     summary.failures = [f for r in records for f in r["failures"]]
+    summary.refused_hdris = header["input_failures"]
     summary.warnings = [w for r in records for w in r.get("warnings", [])]
     if not summary.broken_shards:
-        header = manifest_header(plan, scans_root, hdri_root)
         if task_index is None:
             summary.manifest = manifests.write_manifest(out, manifests.build_manifest(header, records))
         else:
@@ -156,6 +208,18 @@ def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *
             write_json_atomic(summary.manifest, data)
     summary.wall_seconds = time.perf_counter() - start
     return summary
+
+
+def _changed_message(changed: dict[str, list[tuple[str, str]]]) -> str:
+    files = {}
+    for shard, changes in sorted(changed.items()):
+        for name, why in changes:
+            files.setdefault((name, why), []).append(shard)
+    lines = [f"  {name} ({why}): in {', '.join(shards[:3])}{' ...' if len(shards) > 3 else ''}"
+             for (name, why), shards in sorted(files.items())[:20]]
+    more = f"\n  ... and {len(files) - 20} more" if len(files) > 20 else ""
+    return (f"{len(files)} input files changed since the {len(changed)} shards that hold them were rendered:\n"
+            + "\n".join(lines) + more + "\nre-render exactly those shards with --rerender-changed, or restore the files")
 
 
 def _execute(job: JobSpec, shards, args, workers: int, recycle_after_scans: int, ray_address: str | None):
@@ -172,15 +236,21 @@ def _execute(job: JobSpec, shards, args, workers: int, recycle_after_scans: int,
     cores = os.cpu_count() or 1
     per_child = max(1, recycle_after_scans // job.scans_per_shard)
     context = multiprocessing.get_context("spawn")  # never fork a process that holds Dr.Jit state
-    with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context,
-                                                max_tasks_per_child=per_child, initializer=_init_worker,
-                                                initargs=(max(1, cores // workers),)) as pool:
-        futures = {pool.submit(render_shard, job, shard, *args): shard for shard in shards}
-        for future in concurrent.futures.as_completed(futures):
-            try:
-                yield futures[future], future.result()
-            except Exception as error:  # noqa: BLE001 - a dead worker breaks the pool's unfinished shards;
-                yield futures[future], error  # they get no record, so a re-run renders them again
+    # Workers are recycled by giving each batch of shards a fresh pool, not by max_tasks_per_child:
+    # on Python 3.11-3.13 a pool whose worker exits at that limit stops scheduling the queued
+    # shards and the job hangs for ever (CPython gh-115634; found by experiments/fault_injection.py
+    # with 38 shards, 2 workers, 16 per child). A process renders at most `batch` shards, at most
+    # `workers` times the recycling setting, and a dead worker breaks only its batch.
+    batch = workers * per_child
+    for start in range(0, len(shards), batch):
+        with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
+                                                    initargs=(max(1, cores // workers),)) as pool:
+            futures = {pool.submit(render_shard, job, shard, *args): shard for shard in shards[start:start + batch]}
+            for future in concurrent.futures.as_completed(futures):
+                try:
+                    yield futures[future], future.result()
+                except Exception as error:  # noqa: BLE001 - a dead worker breaks the batch's unfinished shards;
+                    yield futures[future], error  # they get no record, so a re-run renders them again
 
 
 def _execute_ray(job: JobSpec, shards, args, address: str, recycle_after_scans: int):

@@ -29,11 +29,12 @@ def build_manifest(header: dict, records: list[dict]) -> dict:
     for record in records:
         for scan_id, files in record["inputs"].items():
             scans[scan_id] = {**scans.get(scan_id, {}), "files": files}
-    failures = [f for name in header["shard_names"] for f in by_name[name]["failures"]]
-    return {**{k: v for k, v in header.items() if k != "shard_names"},
+    # Inputs refused before planning (HDRIs) first, then each shard's failures in shard order.
+    failures = header.get("input_failures", []) + [f for name in header["shard_names"] for f in by_name[name]["failures"]]
+    return {**{k: v for k, v in header.items() if k not in ("shard_names", "input_failures")},
             "inputs": {**header["inputs"], "scans": scans},
             "shards": shards, "num_examples": sum(s["count"] for s in shards),
-            "failures": [{k: f[k] for k in ("scan_id", "path", "reason", "examples")} for f in failures],
+            "failures": [{k: f[k] for k in ("scan_id", "hdri", "path", "reason", "examples") if k in f} for f in failures],
             # Notes starting "warning:" (e.g. cleaning removed many faces): rendered, but worth a look.
             "warnings": [w for name in header["shard_names"] for w in by_name[name].get("warnings", [])]}
 

@@ -1,6 +1,12 @@
 """Deterministic planning: which examples exist, what each one's camera and lighting are, and
 which shard holds it. A pure function of the job spec and the sorted input lists: never of the
 worker count, the order of execution, the time or a restart.
+
+The job's global example order: scans sorted by id, each scan's views in order; example number g
+(from 0) in that order is view g mod V of scan g // V. ``hdri = "cycle"`` gives example g the HDRI
+number g mod M (HDRIs sorted by id), so every usable HDRI is drawn floor(E / M) or ceil(E / M)
+times. (Until 2026-12-15 it used the view index, so with 8 views and 500 HDRIs every scan saw
+HDRIs 0-7; a plan made by that rule has another fingerprint and its output folder is refused.)
 """
 from __future__ import annotations
 
@@ -67,6 +73,8 @@ class Plan:
         """sha256 of the job and every planned example: equal plans give equal datasets."""
         payload = {"job": self.job.fingerprint(), "hdris": [hdri_id(p) for p in self.hdris],
                    "shards": [[s.name, [asdict(e) for e in s.examples]] for s in self.shards]}
+        if self.job.lighting.hdri == "cycle":   # the rule changed (module docstring): no old plan matches
+            payload["cycle"] = "global example order"
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
     def slice(self, task_index: int, num_tasks: int) -> tuple[ShardTask, ...]:
@@ -76,7 +84,8 @@ class Plan:
         return tuple(s for s in self.shards if s.index % num_tasks == task_index)
 
 
-def plan_example(job: JobSpec, scan_id: str, view_index: int, hdri_ids: list[str]) -> ExampleTask:
+def plan_example(job: JobSpec, scan_id: str, view_index: int, hdri_ids: list[str], example_index: int) -> ExampleTask:
+    """Example `view_index` of scan `scan_id`, number `example_index` in the job's global order."""
     seed = example_seed(job.seed, scan_id, view_index)
     rng = np.random.default_rng(seed)
     cam, light = job.camera, job.lighting
@@ -94,7 +103,7 @@ def plan_example(job: JobSpec, scan_id: str, view_index: int, hdri_ids: list[str
         rotation = light.rotation_deg
     hdri = None
     if hdri_ids:
-        hdri = hdri_ids[pick] if light.hdri == "random" else hdri_ids[view_index % len(hdri_ids)]
+        hdri = hdri_ids[pick] if light.hdri == "random" else hdri_ids[example_index % len(hdri_ids)]
     return ExampleTask(example_key(scan_id, view_index), scan_id, view_index, seed, yaw % 360.0, pitch, roll,
                        fov, hdri, rotation, ev)
 
@@ -105,10 +114,11 @@ def make_plan(job: JobSpec, scans: list[ScanSource], hdris: list[Path]) -> Plan:
     ids = [hdri_id(p) for p in hdris]
     if len(set(ids)) != len(ids):
         raise ValueError(f"two HDRIs share an id: {sorted(i for i in ids if ids.count(i) > 1)}")
-    per_shard = job.scans_per_shard
+    per_shard, views = job.scans_per_shard, job.camera.views_per_scan
     shards = []
     for index, start in enumerate(range(0, len(scans), per_shard)):
         group = scans[start:start + per_shard]
-        examples = tuple(plan_example(job, s.scan_id, k, ids) for s in group for k in range(job.camera.views_per_scan))
+        examples = tuple(plan_example(job, s.scan_id, k, ids, (start + i) * views + k)
+                         for i, s in enumerate(group) for k in range(views))
         shards.append(ShardTask(index, shard_name(index), tuple(s.scan_id for s in group), examples))
     return Plan(job, tuple(scans), tuple(hdris), tuple(shards))

@@ -20,6 +20,12 @@ class ScanError(ValueError):
         self.reason = reason
         super().__init__(f"{self.path}: {reason}")
 
+    def __reduce__(self):
+        # Pickled with both arguments: a scan known bad at discovery travels to worker processes
+        # inside its ScanSource, and the default (the message alone) cannot be unpickled there,
+        # which broke the whole process pool (found by experiments/fault_injection.py).
+        return type(self), (self.path, self.reason)
+
 
 @dataclass
 class Scan:

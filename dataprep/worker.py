@@ -21,6 +21,7 @@ from .clean import WARNING, clean_scan
 from .example import Lighting, render_example
 from .exr import encode_example, exr_threads
 from .hdri import Environment, load_environment
+from .inputs import file_record, scan_file_records
 from .jobs import JobSpec
 from .normals import shading_normals
 from .plan import ExampleTask, ShardTask
@@ -60,17 +61,6 @@ def _failure(source: ScanSource | None, path, error: BaseException, keys) -> dic
     return {"scan_id": source.scan_id if source else None, "path": str(path), "reason": reason,
             "examples": list(keys),
             "traceback": "".join(traceback.format_exception(type(error), error, error.__traceback__))}
-
-
-def _input_checksums(source: ScanSource, scans_root: Path) -> dict[str, str]:
-    """sha256 of every file the scan may read: its folder (recursively) or, for a mesh loose in
-    the root, the mesh and the files named after it."""
-    root = Path(scans_root)
-    if source.folder.resolve() == root.resolve():
-        files = [p for p in source.folder.iterdir() if p.is_file() and p.name.startswith(source.texture_prefix)]
-    else:
-        files = [p for p in source.folder.rglob("*") if p.is_file()]
-    return {str(p.relative_to(root)): shards.file_sha256(p) for p in sorted(files)}
 
 
 class _HdriCache:
@@ -145,8 +135,9 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
             source = sources[scan_id]
             tasks = [t for t in shard.examples if t.scan_id == scan_id]
             try:
+                # Recorded for every scan, failed ones too: a resume notices a changed (or fixed) file.
+                checksums[scan_id] = scan_file_records(source, Path(scans_root))
                 scan = timings.measure("load", _prepare, job, source)
-                checksums[scan_id] = _input_checksums(source, scans_root)
                 warnings += [{"scan_id": scan_id, "path": _relative(scan.source, scans_root), "warning": note}
                              for note in scan.notes if note.startswith(WARNING)]
                 # Once per scan, for the scene and every view's points alike.
@@ -189,6 +180,8 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
     record = {"shard": shard.name, "index": shard.index, "plan_fingerprint": plan_fingerprint,
               "examples": sorted(members), "count": len(members), "sha256": sha, "bytes": size,
               "failures": failures, "warnings": warnings, "inputs": checksums,
+              "hdris": {h: file_record(hdris[h]) for h in sorted({t.hdri_id for t in shard.examples} - {None})
+                        if Path(hdris[h]).is_file()},
               "seconds": {stage: sum(timings.seconds.get(p, 0.0) for p in passes) for stage, passes in STAGES.items()},
               "passes": dict(timings.seconds)}
     shards.write_json_atomic(record_path(out, shard.name), record)

@@ -107,18 +107,29 @@ def make_inputs(out: Path) -> tuple[Path, Path]:
         for seed in HDRI_SEEDS:
             write_synth_hdri(hdri / f"sky_{seed}.exr", seed=seed)
         (out / "inputs" / "done").write_text("")
+    test_hdri = _test_hdri(out)
+    if not (test_hdri / f"sky_{HDRI_SEEDS[0]}.exr").is_file():
+        write_synth_hdri(test_hdri / f"sky_{HDRI_SEEDS[0]}.exr", seed=HDRI_SEEDS[0])
     return scans, hdri
+
+
+def _test_hdri(out: Path) -> Path:
+    """The test views' one sky: every test person under the same light. (hdri = "cycle" over the
+    three skies gave every person sky 0 while it used the view index; it now cycles over the
+    global example order, so the test job gets a folder holding sky 0 alone: the same examples.)"""
+    return out / "inputs" / "hdri_test"
 
 
 def render(out: Path, preset: Preset, scans: Path, hdri: Path, log) -> dict:
     seconds = {}
-    for name, path, views in (("train", TRAIN_JOB, preset.views_per_scan), ("test", TEST_JOB, 1)):
+    for name, path, views, skies in (("train", TRAIN_JOB, preset.views_per_scan, hdri),
+                                     ("test", TEST_JOB, 1, _test_hdri(out))):
         job = load_job(path)
         job = dataclasses.replace(job, image=dataclasses.replace(job.image, resolution=preset.resolution),
                                   camera=dataclasses.replace(job.camera, views_per_scan=views),
                                   output=dataclasses.replace(job.output, examples_per_shard=views))
         start = time.perf_counter()
-        summary = run_job(job, scans, hdri, out / "data" / name, workers=min(2, os.cpu_count() or 1),
+        summary = run_job(job, scans, skies, out / "data" / name, workers=min(2, os.cpu_count() or 1),
                           progress=False)
         if summary.broken_shards or summary.failures:
             raise RuntimeError(f"rendering {name} failed: {summary.broken_shards or summary.failures}")

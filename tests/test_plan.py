@@ -1,6 +1,8 @@
 """Planning is a pure function of the job and the inputs: seeds come from (job seed, scan id,
 view index) only; slices partition the shards."""
+import dataclasses
 import hashlib
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -65,9 +67,9 @@ def documented_seed(job_seed: int, scan_id: str, view_index: int) -> int:
     return int.from_bytes(hashlib.sha256(f"{job_seed}/{scan_id}/{view_index}".encode()).digest()[:8], "little") >> 1
 
 
-def documented_draws(job: dict, scan_id: str, k: int, hdris: list[str]) -> dict:
+def documented_draws(job: dict, scan_id: str, k: int, hdris: list[str], g: int = 0) -> dict:
     """The seven draws of docs/jobs.md in their documented order, from numpy.random.default_rng(seed),
-    written from the page and not from dataprep.plan."""
+    written from the page and not from dataprep.plan; `g` is the example's number in the job's order."""
     cam, light = job.get("camera", {}), job.get("lighting", {})
     views, span = cam.get("views_per_scan", 8), cam.get("yaw_span_deg", 360.0)
     yaw_j, pitch_j, roll_j = cam.get("yaw_jitter_deg", 10.0), cam.get("pitch_jitter_deg", 10.0), cam.get("roll_jitter_deg", 0.0)
@@ -84,7 +86,7 @@ def documented_draws(job: dict, scan_id: str, k: int, hdris: list[str]) -> dict:
         rotation = light.get("rotation_deg", 0.0)
     hdri = None
     if hdris:
-        hdri = hdris[pick] if light.get("hdri", "random") == "random" else hdris[k % len(hdris)]
+        hdri = hdris[pick] if light.get("hdri", "random") == "random" else hdris[g % len(hdris)]
     return {"yaw_deg": yaw, "pitch_deg": pitch, "roll_deg": roll, "fov_deg": fov_deg, "hdri_id": hdri,
             "rotation_deg": rotation, "ev": ev}
 
@@ -107,12 +109,14 @@ def test_plan_follows_the_documented_draws(name, hdri_count):
     spec = JOBS[name]
     job = parse_job(spec)
     hdris = [f"sky_{i}" for i in range(hdri_count)]
-    for scan_id in ("spot", "b"):
-        for k in range(job.camera.views_per_scan):
-            task = plan_example(job, scan_id, k, hdris)
+    views = job.camera.views_per_scan
+    for position, scan_id in enumerate(("b", "spot")):           # sorted by id: b is scan 0
+        for k in range(views):
+            task = plan_example(job, scan_id, k, hdris, position * views + k)
             assert task.seed == documented_seed(job.seed, scan_id, k)
-            drawn = {field: getattr(task, field) for field in documented_draws(spec, scan_id, k, hdris)}
-            assert drawn == pytest.approx(documented_draws(spec, scan_id, k, hdris)), (name, scan_id, k)
+            expected = documented_draws(spec, scan_id, k, hdris, position * views + k)
+            drawn = {field: getattr(task, field) for field in expected}
+            assert drawn == pytest.approx(expected), (name, scan_id, k)
 
 
 def test_the_numbers_quoted_in_docs_jobs_md():
@@ -121,7 +125,7 @@ def test_the_numbers_quoted_in_docs_jobs_md():
     for n in (0, 1, 2, 5):   # draw 5 always consumes one number, so the HDRI count changes nothing else
         drawn = documented_draws({}, "scan", 0, [f"h{i}" for i in range(n)])
         assert round(drawn["rotation_deg"], 2) == 96.82 and round(drawn["ev"], 3) == -0.183
-        assert drawn == pytest.approx({f: getattr(plan_example(parse_job({}), "scan", 0, [f"h{i}" for i in range(n)]), f)
+        assert drawn == pytest.approx({f: getattr(plan_example(parse_job({}), "scan", 0, [f"h{i}" for i in range(n)], 0), f)
                                        for f in drawn})
 
 
@@ -130,4 +134,23 @@ def test_a_misordered_draw_is_caught():
     rng = np.random.default_rng(documented_seed(0, "scan", 0))
     [rng.uniform() for _ in range(4)]
     swapped_rotation = rng.uniform(0.0, 360.0)
-    assert round(swapped_rotation, 2) != round(plan_example(parse_job({}), "scan", 0, ["a", "b"]).rotation_deg, 2)
+    assert round(swapped_rotation, 2) != round(plan_example(parse_job({}), "scan", 0, ["a", "b"], 0).rotation_deg, 2)
+
+
+def test_cycle_spreads_every_hdri_over_the_global_example_order():
+    # 500 HDRIs, 8 views per scan: the old rule (view index) used HDRIs 0-7 only (issue 15).
+    job = parse_job({"camera": {"views_per_scan": 8}, "lighting": {"hdri": "cycle"}, "output": {"examples_per_shard": 16}})
+    scans = [ScanSource(f"s{i:03d}", Path(f"s{i:03d}"), Path(f"s{i:03d}/m.obj")) for i in range(130)]
+    hdris = [Path(f"sky_{i:03d}.exr") for i in range(500)]
+    plan = make_plan(job, scans, hdris)
+    used = Counter(e.hdri_id for shard in plan.shards for e in shard.examples)
+    assert plan.num_examples == 1040 and len(used) == 500                  # every HDRI is used
+    assert set(used.values()) == {2, 3} and sum(v == 3 for v in used.values()) == 1040 - 2 * 500
+    # Example g (scans sorted by id, then views) has HDRI g mod 500, whichever shard holds it.
+    order = [e for shard in plan.shards for e in shard.examples]
+    assert [e.hdri_id for e in order[:3]] == ["sky_000", "sky_001", "sky_002"]
+    assert order[503].hdri_id == "sky_003" and order[503].key == "s062_v007"
+    # The rule is part of the fingerprint: a plan by the view-index rule cannot match this one.
+    random_plan = make_plan(dataclasses.replace(job, lighting=dataclasses.replace(job.lighting, hdri="random")),
+                            scans, hdris)
+    assert random_plan.fingerprint() != plan.fingerprint()

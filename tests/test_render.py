@@ -87,7 +87,7 @@ def test_another_job_in_the_same_folder_is_refused(inputs, tmp_path):
 
     out = tmp_path / "mixed"
     run_job(parse_job(JOB), *inputs, out, workers=0, progress=False)
-    with pytest.raises(RenderError, match="another job"):
+    with pytest.raises(RenderError, match="another plan.s dataset .*the job differs"):
         run_job(parse_job({**JOB, "seed": 3}), *inputs, out, workers=0, progress=False)
 
 

@@ -1,0 +1,205 @@
+"""A job's inputs, every entry accounted for: scans and HDRIs found, HDRIs checked, the rest skipped.
+
+Every entry directly under ``--scans`` and every file under ``--hdri`` ends in exactly one of:
+a scan or HDRI the plan uses; a failure with its reason (a scan that cannot be loaded, an HDRI
+that cannot be decoded or is not a usable environment map); or a skip with its reason (a hidden
+file, an empty folder, a folder without a mesh, an unsupported format such as ``.fbx`` or
+``.zip``). Skips and HDRI failures go into the manifest (``inputs.skipped``, ``failures``) and the
+summary, so an interrupted download is visible instead of silently missing.
+
+HDRIs are validated once, before planning, by decoding them (``hdri.load_environment``: finite,
+2:1, non-negative, not black): a broken map then costs only itself, and the plan (and its
+fingerprint) depends on the usable maps alone. Maps with NaN or infinite pixels are refused, not
+repaired: a map with them is a broken file, and clamping would change its light silently.
+Decoding 500 maps takes minutes, so the results are kept in the output folder
+(``hdri_checks.json``) keyed by absolute path, size and mtime; a resume re-checks only changed files.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from .hdri import HDRI_SUFFIXES, discover_hdris, hdri_id, load_environment
+from .scan import ScanError
+from .scans import MESH_EXTS, SIDECAR, discover_scans, ScanSource
+from .shards import file_sha256, write_json_atomic
+
+HDRI_CHECKS = "hdri_checks.json"
+ARCHIVES = (".zip", ".tar", ".gz", ".tgz", ".bz2", ".xz", ".7z", ".rar")
+OTHER_MESH_FORMATS = (".fbx", ".blend", ".dae", ".abc", ".usd", ".usda", ".usdz", ".stl", ".off", ".3ds", ".max", ".c4d")
+
+
+@dataclass(frozen=True)
+class Skipped:
+    """An input entry the job does not use, and why."""
+
+    kind: str      # "scan" or "hdri"
+    path: str      # relative to its root
+    reason: str
+
+
+@dataclass(frozen=True)
+class HdriCheck:
+    """One HDRI file's validation: usable, or the reason it is not."""
+
+    path: Path
+    size: int
+    mtime_ns: int
+    sha256: str
+    problem: str | None    # None: usable
+
+    def key(self, root: Path) -> str:
+        return str(self.path.relative_to(root))
+
+
+def _skip_reason_for_scan_entry(entry: Path) -> str:
+    """Why an entry under the scan root that is neither a scan nor a scan's problem is not used."""
+    if entry.name.startswith("."):
+        return "hidden"
+    if entry.name.startswith("__"):
+        return "archive metadata folder (such as __MACOSX)"
+    if entry.is_dir():
+        files = [p for p in entry.rglob("*") if p.is_file()]
+        if not files:
+            return "empty folder (an interrupted download?)"
+        nested = sorted(p for p in files if p.suffix.lower() in MESH_EXTS)
+        if nested:
+            return (f"no mesh file directly in it (found {nested[0].relative_to(entry)} in a subfolder; "
+                    f"name it with mesh = \"...\" in {SIDECAR})")
+        kinds = sorted({p.suffix.lower() or p.name for p in files})
+        return f"no mesh file ({', '.join(MESH_EXTS)}); it holds {', '.join(kinds[:6])}"
+    suffix = entry.suffix.lower()
+    if suffix in ARCHIVES:
+        return f"an archive ({suffix}): unpack it into a scan folder"
+    if suffix in OTHER_MESH_FORMATS:
+        return f"unsupported mesh format {suffix} (supported: {', '.join(MESH_EXTS)})"
+    return f"not a mesh file (supported: {', '.join(MESH_EXTS)})"
+
+
+def scan_inventory(root: Path) -> tuple[list[ScanSource], list[Skipped]]:
+    """The scans under `root` (as ``scans.discover_scans``) and every other entry, skipped with a reason."""
+    root = Path(root)
+    sources = discover_scans(root)
+    used = {s.mesh for s in sources if s.folder.resolve() == root.resolve()} | \
+           {s.folder for s in sources if s.folder.resolve() != root.resolve()}
+    skipped = [Skipped("scan", entry.name, _skip_reason_for_scan_entry(entry))
+               for entry in sorted(root.iterdir()) if entry not in used]
+    return sources, skipped
+
+
+def hdri_inventory(root: Path) -> tuple[list[Path], list[Skipped]]:
+    """The HDRI files under `root` (recursively, as ``hdri.discover_hdris``) and every other file, skipped."""
+    root = Path(root)
+    candidates = discover_hdris(root)
+    hidden = [p for p in candidates if any(part.startswith(".") for part in p.relative_to(root).parts)]
+    skipped = [Skipped("hdri", str(p.relative_to(root)), "hidden") for p in hidden]
+    for path in sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() not in HDRI_SUFFIXES):
+        relative = path.relative_to(root)
+        hidden_file = any(part.startswith(".") for part in relative.parts)
+        skipped.append(Skipped("hdri", str(relative), "hidden" if hidden_file else
+                               f"not an HDRI ({', '.join(HDRI_SUFFIXES)})"))
+    return [p for p in candidates if p not in hidden], sorted(skipped, key=lambda s: s.path)
+
+
+def _stat(path: Path) -> tuple[int, int]:
+    status = path.stat()
+    return status.st_size, status.st_mtime_ns
+
+
+def check_hdris(paths: list[Path], cache_file: Path | None = None) -> list[HdriCheck]:
+    """Decode every HDRI once (reusing `cache_file`'s verdicts for files of the same size and
+    mtime); a usable map has ``problem`` None."""
+    cached = {}
+    if cache_file is not None and cache_file.is_file():
+        try:
+            cached = json.loads(cache_file.read_text())
+        except ValueError:
+            cached = {}      # a cache cut by kill -9 is rebuilt, not trusted
+    checks = []
+    for path in paths:
+        size, mtime = _stat(path)
+        old = cached.get(str(path.resolve()))
+        if old and old.get("size") == size and old.get("mtime_ns") == mtime:
+            checks.append(HdriCheck(path, size, mtime, old["sha256"], old["problem"]))
+            continue
+        try:
+            load_environment(path)
+            problem = None
+        except ScanError as error:
+            problem = error.reason
+        checks.append(HdriCheck(path, size, mtime, file_sha256(path), problem))
+    return checks
+
+
+def write_hdri_checks(checks: list[HdriCheck], cache_file: Path) -> None:
+    """Keyed by absolute path: a cache never vouches for a file it did not see."""
+    write_json_atomic(cache_file, {str(c.path.resolve()): {k: v for k, v in asdict(c).items() if k != "path"}
+                                   for c in checks})
+
+
+def hdri_failure(check: HdriCheck, root: Path) -> dict:
+    """A refused HDRI as a manifest failure (no examples: the plan never drew it)."""
+    return {"scan_id": None, "hdri": hdri_id(check.path), "path": check.key(root), "reason": check.problem,
+            "examples": []}
+
+
+# ----------------------------------------------------------------------- changed inputs on resume
+
+def scan_files(source: ScanSource, scans_root: Path) -> list[Path]:
+    """Every file the scan may read: its folder (recursively) or, for a mesh loose in the root,
+    the mesh and the files named after it."""
+    root = Path(scans_root)
+    if source.folder.resolve() == root.resolve():
+        return sorted(p for p in source.folder.iterdir() if p.is_file() and p.name.startswith(source.texture_prefix))
+    return sorted(p for p in source.folder.rglob("*") if p.is_file())
+
+
+_HASHED: dict[tuple[str, int, int], str] = {}   # (path, size, mtime_ns) -> sha256, per process
+
+
+def file_record(path: Path) -> dict:
+    """What a shard record keeps of an input file: its checksum, and size + mtime to skip
+    re-hashing unchanged files on resume. A worker hashes each HDRI once, not once per shard."""
+    size, mtime = _stat(path)
+    key = (str(path), size, mtime)
+    if key not in _HASHED:
+        _HASHED[key] = file_sha256(path)
+    return {"sha256": _HASHED[key], "size": size, "mtime_ns": mtime}
+
+
+def scan_file_records(source: ScanSource, scans_root: Path) -> dict[str, dict]:
+    return {str(p.relative_to(scans_root)): file_record(p) for p in scan_files(source, scans_root)}
+
+
+def _changed(path: Path, recorded) -> str | None:
+    """Why the file at `path` is not the recorded one (None: it is)."""
+    if not path.is_file():
+        return "removed"
+    if isinstance(recorded, str):                      # records before 2026-12-15: sha256 only
+        recorded = {"sha256": recorded}
+    size, mtime = _stat(path)
+    if recorded.get("size") == size and recorded.get("mtime_ns") == mtime:
+        return None                                    # same size and mtime: not re-hashed
+    if file_sha256(path) == recorded["sha256"]:
+        return None
+    return "content changed" if recorded.get("size") in (None, size) else f"size {recorded['size']} -> {size}"
+
+
+def changed_inputs(record: dict, sources: dict[str, ScanSource], scans_root: Path,
+                   hdri_paths: dict[str, Path], hdri_root: Path | None) -> list[tuple[str, str]]:
+    """(file, what changed) for every input of a finished shard that is not what it was when
+    the shard was rendered: the scans' files (added, removed, changed) and the HDRIs it used."""
+    changes = []
+    for scan_id, files in record.get("inputs", {}).items():
+        source = sources.get(scan_id)
+        if source is None:
+            continue                                   # a removed scan changes the plan: refused before
+        now = {str(p.relative_to(scans_root)) for p in scan_files(source, scans_root)}
+        changes += [(name, "added") for name in sorted(now - set(files))]
+        changes += [(name, why) for name, recorded in sorted(files.items())
+                    if (why := _changed(scans_root / name, recorded)) is not None]
+    for hdri, recorded in record.get("hdris", {}).items():
+        if hdri in hdri_paths and (why := _changed(hdri_paths[hdri], recorded)) is not None:
+            changes.append((str(hdri_paths[hdri].relative_to(hdri_root)), why))
+    return changes
