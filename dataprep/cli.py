@@ -7,6 +7,7 @@
     dataprep merge-manifests out/render            # after all slices of a batch array finished
     dataprep verify out/render                     # manifest vs shards, format and value checks
     dataprep preview out/render --out preview.png  # contact sheet of the first examples
+    dataprep report out/render --out report.html   # one HTML page: inputs, counts, histograms, thumbnails
 """
 from __future__ import annotations
 
@@ -163,6 +164,14 @@ def _demo(args) -> int:
     return 0 if summary.ok and report.ok else 1
 
 
+def _dataset_report(args) -> int:
+    from .report import write_report
+    stats = write_report(args.out_dir, args.out, max_decoded=args.max_decoded, thumbnails=args.thumbnails)
+    print(f"wrote {args.out} ({stats.examples} examples, {len(stats.decoded)} decoded, "
+          f"{len(stats.problems)} unreadable)")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="dataprep", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -214,6 +223,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True, help="PNG file to write")
     p.add_argument("--max-examples", type=_positive_int, default=4)
 
+    p = commands.add_parser("report", help="one self-contained HTML page about a dataset (docs/cli.md)")
+    p.add_argument("out_dir", type=Path, metavar="DIR", help="dataset folder (with manifest.json)")
+    p.add_argument("--out", type=Path, required=True, help="HTML file to write")
+    p.add_argument("--max-decoded", type=_positive_int, default=2000,
+                   help="decode the EXRs of at most this many examples, evenly spaced (mask and depth statistics)")
+    p.add_argument("--thumbnails", type=int, default=24, help="thumbnails shown, among the decoded examples")
+
     args = parser.parse_args(argv)
     try:
         if args.command == "synth":
@@ -242,6 +258,8 @@ def main(argv: list[str] | None = None) -> int:
             from .shard_preview import write_dataset_preview
             keys = write_dataset_preview(args.source, args.out, args.max_examples)
             print(f"wrote {args.out} ({len(keys)} examples: {', '.join(keys)})")
+        elif args.command == "report":
+            return _dataset_report(args)
         elif args.command == "merge-manifests":
             from .manifest import merge_slice_manifests
             print(f"wrote {merge_slice_manifests(args.out)}")

@@ -1,41 +1,31 @@
 """A contact sheet of the first examples of a shard or dataset, for people (not data).
 
 One row per example, columns RGB, albedo front/back, normal front/back, depth front/back
-(the per-map images of :func:`dataprep.preview.panels`), the example key written above each
-row and the column titles at the top. Small images are enlarged by an integer factor (nearest
-neighbour, so pixels stay pixels) until a panel is at least ``MIN_PANEL`` pixels wide.
+(the per-map images of :func:`dataprep.preview.panels`), the example key in a band above each
+row and the column titles in a band at the top. Small images are enlarged by an integer factor
+(nearest neighbour, so pixels stay pixels) until a panel is at least ``preview.MIN_TILE`` pixels
+wide; bands and labels are those of the per-example sheets (dataprep/preview.py).
 """
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, ImageDraw
+from PIL import Image
 
-from .preview import panels
+from .preview import BACKGROUND, enlarge, label_band, label_image, panels, tile_scale, to_uint8
 from .shards import read_shard
 
 COLUMNS = ("rgb", "albedo front", "albedo back", "normal front", "normal back", "depth front", "depth back")
 TITLES = ("rgb", "albedo F", "albedo B", "normal F", "normal B", "depth F", "depth B")
-HEADER = 16       # pixels of the column-title strip at the top
-LABEL = 14        # pixels of the key strip above each row
-MIN_PANEL = 128   # panels are enlarged by an integer factor to at least this width
-BACKGROUND = (40, 40, 40)
-TEXT = (230, 230, 230)
-
-
-def _to_uint8(image: np.ndarray) -> np.ndarray:
-    return (np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8)
-
-
-def panel_scale(width: int) -> int:
-    return max(1, -(-MIN_PANEL // max(1, width)))
 
 
 def sheet_size(rows: int, height: int, width: int) -> tuple[int, int]:
-    """(width, height) in pixels of a sheet of ``rows`` examples of ``height`` x ``width`` images."""
-    scale = panel_scale(width)
-    return len(COLUMNS) * width * scale, HEADER + rows * (LABEL + height * scale)
+    """(width, height) in pixels of a sheet of ``rows`` examples of ``height`` x ``width`` images:
+    a title band, then per row a key band and the enlarged images (bands: preview.label_band)."""
+    scale = tile_scale(width)
+    band = label_band(width * scale)
+    return len(COLUMNS) * width * scale, band + rows * (band + height * scale)
 
 
 def shard_paths(source: Path) -> list[Path]:
@@ -79,22 +69,18 @@ def write_dataset_preview(source: Path, out_png: Path, max_examples: int = 4) ->
     if not rows:
         raise ValueError(f"{source}: no examples to preview")
     h, w = rows[0][1][0].shape[:2]
-    scale = panel_scale(w)
+    scale = tile_scale(w)
+    pw, band = w * scale, label_band(w * scale)
     sheet = Image.new("RGB", sheet_size(len(rows), h, w), BACKGROUND)
-    draw = ImageDraw.Draw(sheet)
-    pw = w * scale
     for c, title in enumerate(TITLES):
-        draw.text((c * pw + 2, 2), title, fill=TEXT)
+        sheet.paste(label_image(title, pw, band)[0], (c * pw, 0))
     for r, (key, images) in enumerate(rows):
-        y = HEADER + r * (LABEL + h * scale)
-        draw.text((2, y + 1), key, fill=TEXT)
+        y = band + r * (band + h * scale)
+        sheet.paste(label_image(key, len(COLUMNS) * pw, band)[0], (0, y))
         for c, image in enumerate(images):
             if image.shape[:2] != (h, w):
                 raise ValueError(f"{key}: images are {image.shape[1]}x{image.shape[0]}, the first row's are {w}x{h}")
-            tile = Image.fromarray(_to_uint8(image))
-            if scale > 1:
-                tile = tile.resize((pw, h * scale), Image.NEAREST)
-            sheet.paste(tile, (c * pw, y + LABEL))
+            sheet.paste(Image.fromarray(enlarge(to_uint8(image), scale)), (c * pw, y + band))
     out_png = Path(out_png)
     out_png.parent.mkdir(parents=True, exist_ok=True)
     sheet.save(out_png)

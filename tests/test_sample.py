@@ -10,6 +10,7 @@ from PIL import Image
 
 from dataprep.execute import run_job
 from dataprep.jobs import parse_job
+from dataprep.preview import contact_sheet_size
 from dataprep.synth import write_synth_inputs
 from model import cli
 from model.config import tiny
@@ -57,6 +58,8 @@ def test_rgba_photo_gives_meshes_observations_heatmaps_and_summary(trained, tmp_
     names = {p.name for p in out.iterdir()}
     for i in range(2):
         assert {f"sample_{i:02d}.exr", f"sample_{i:02d}.png", f"sample_{i:02d}_shaded.png"} <= names
+        with Image.open(out / f"sample_{i:02d}.png") as sheet:   # 8 maps, 3 to a row, 64 px enlarged to 256
+            assert sheet.size == contact_sheet_size(64, 64) == (3 * 256, 3 * (16 + 256))
         if summary["meshes"][i] == "ok":
             assert {f"sample_{i:02d}.ply", f"sample_{i:02d}.glb", f"sample_{i:02d}.obj"} <= names
         else:

@@ -13,7 +13,8 @@ from PIL import Image
 from dataprep.execute import run_job
 from dataprep.exr import decode_example, encode_example
 from dataprep.jobs import load_job
-from dataprep.shard_preview import HEADER, LABEL, panel_scale, sheet_size, write_dataset_preview
+from dataprep.preview import label_band, tile_scale
+from dataprep.shard_preview import sheet_size, write_dataset_preview
 from dataprep.shards import file_sha256, iter_members, write_shard
 from dataprep.synth import write_synth_inputs
 from dataprep.verify import verify_dataset
@@ -186,8 +187,9 @@ def test_preview_rows_and_content(rendered, tmp_path):
     resolution = _manifest(rendered)["job"]["image"]["resolution"]
     image = np.asarray(Image.open(out).convert("RGB"))
     assert (image.shape[1], image.shape[0]) == sheet_size(len(keys), resolution, resolution)
-    side = resolution * panel_scale(resolution)
-    first_rgb = image[HEADER + LABEL: HEADER + LABEL + side, :side]
+    side = resolution * tile_scale(resolution)
+    band = label_band(side)   # the title band, then the first row's key band
+    first_rgb = image[2 * band: 2 * band + side, :side]
     assert first_rgb.max() > 40, "the first row's RGB panel is black"
 
     one = write_dataset_preview(rendered / SHARD, tmp_path / "one.png", max_examples=1)
