@@ -205,10 +205,40 @@ def run(out: Path, size: str = "test", seed: int = 0, log=print) -> dict:
         "datasets_identical": digests == reference,
         "exit_codes": {"final": code, "resume": resume_code, "uninterrupted": reference_code},
         "seconds": {"inputs": round(inputs_seconds, 1), "interrupted_runs": round(interrupted_seconds, 1),
-                    "resume_with_nothing_to_do": round(resume_seconds, 2), "uninterrupted": round(reference_seconds, 1)},
+                    "resume_with_nothing_to_do": round(resume_seconds, 2),
+                    # run_job's own wall time of that resume (inventory, HDRI checks from the cache,
+                    # plan, input comparison, manifest), without the interpreter and imports:
+                    "resume_run_job": resume_summary["wall_seconds"] if resume_summary else None,
+                    "uninterrupted": round(reference_seconds, 1)},
     }
     (out / "results.json").write_text(json.dumps(result, indent=1) + "\n")
     return result
+
+
+def markdown(result: dict) -> str:
+    """The figures as the table of docs/reliability.md."""
+    changed, seconds = result["changed_scan"], result["seconds"]
+    killed = [k for k in result["kills"] if k["killed"]]
+    rows = [
+        ("inputs", f"{result['scans']} scan entries ({result['good_scans']} good), {result['hdris']} HDRIs "
+                   f"({result['good_hdris']} good), {result['bad_injected']} bad inputs injected (scan root junk included)"),
+        ("examples expected / present", f"{result['examples_expected']} / {result['examples_present']}"),
+        ("good examples lost", str(result["good_examples_lost"])),
+        ("bad inputs reported by name with the expected reason", f"{result['bad_reported_correctly']} of {result['bad_injected']}"
+         + (f" (missed: {', '.join(result['bad_missed'])})" if result["bad_missed"] else "")),
+        ("entries reported that were not injected", str(len(result["reported_but_not_injected"]))),
+        ("SIGKILLs", f"{len(killed)}, after " + ", ".join(str(k["finished_then"]) for k in killed)
+         + f" of {result['shards']} shards"),
+        ("changed scan", f"{changed['scan']} ({changed['shard']}): resume refused with exit {changed['exit_code']}, "
+                         f"naming file and shard: {'yes' if changed['names_file_and_shard'] else 'NO'}; "
+                         "later runs with --rerender-changed re-rendered it (byte-identical to the reference)"),
+        ("shards byte-identical to an uninterrupted run", f"{result['shards_identical_to_uninterrupted']} of {result['shards']}"),
+        ("resume overhead (a run that finds every shard finished)",
+         f"{seconds['resume_with_nothing_to_do']} s for the command, {seconds.get('resume_run_job')} s of it in run_job"),
+        ("wall time: inputs / interrupted runs / uninterrupted run",
+         f"{seconds['inputs']} s / {seconds['interrupted_runs']} s / {seconds['uninterrupted']} s"),
+    ]
+    return "\n".join(["| figure | value |", "|---|---|", *(f"| {a} | {b} |" for a, b in rows)])
 
 
 def main() -> None:
@@ -219,6 +249,7 @@ def main() -> None:
     args = parser.parse_args()
     result = run(args.out, args.size, args.seed)
     print(json.dumps(result, indent=1))
+    print(markdown(result))
 
 
 if __name__ == "__main__":
