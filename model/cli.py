@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("exr", type=Path, nargs="+")
     p = commands.add_parser("train", help="train DiffHuman on rendered shards")
     p.add_argument("--shards", required=True, help="dataset folder, glob or brace pattern of shard .tar files")
-    p.add_argument("--config", default="tiny", help="'tiny', 'paper' or a TOML file (preset + overrides)")
+    p.add_argument("--config", default="tiny", help="'tiny', 'paper', 'paper_cfg' or a TOML file (preset + overrides)")
     p.add_argument("--out", type=Path, required=True, help="run folder: checkpoint.pt, metrics.jsonl, config.json")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (default: config)")

@@ -34,7 +34,7 @@ class DiffusionConfig:
     schedule: str = "linear"             # "linear" (DDPM betas 1e-4 .. 2e-2) or "cosine" (Nichol & Dhariwal)
     beta_start: float = 1e-4             # linear schedule
     beta_end: float = 2e-2               # linear schedule
-    cond_dropout: float = 0.0            # probability of dropping I (classifier-free guidance; paper: 0.2)
+    cond_dropout: float = 0.0            # probability of dropping I (classifier-free guidance; paper_cfg: 0.2)
     deterministic: bool = False          # ablation (PHORHUM-like): no diffusion input, x_t = 0 and t = T always
 
 
@@ -103,21 +103,30 @@ def tiny() -> Config:
 def paper() -> Config:
     """The paper's sizes (Sec. Implementation Details): g and h are U-Nets with 13 encoder-decoder
     layers (6 down, bottleneck, 6 up), filters doubling from 64 to 512 (g) and to 128 (h); g
-    outputs 256-d pixel-aligned features at 512x512; 32x32 render patches; CFG dropout 0.2."""
+    outputs 256-d pixel-aligned features at 512x512; 32x32 render patches. No condition dropout:
+    the paper's main model always sees I (supp., "Classifier-free guidance" and its table: the model
+    trained without dropping, row 3, beats the one trained with it on every metric)."""
     return Config(
         preset="paper",
         network=NetworkConfig(resolution=512, g_channels=(64, 128, 256, 512, 512, 512),
                               h_channels=(64, 128, 128, 128, 128, 128), feature_dim=256, time_dim=256,
                               light_dim=64, f_hidden=512, f_layers=8, s_hidden=256),
         render=RenderConfig(patch=32, patches_per_example=1, trace_steps=32),
-        diffusion=DiffusionConfig(cond_dropout=0.2),
         loss=LossConfig(surface_points=8192, near_points=8192),
         train=TrainConfig(batch_size=4, lr=1e-4, warmup_steps=2000, max_steps=500_000, checkpoint_every=5000,
                           log_every=100, num_workers=8, shuffle_buffer=2000),
     )
 
 
-PRESETS = {"tiny": tiny, "paper": paper}
+def paper_cfg() -> Config:
+    """`paper` trained for classifier-free guidance, as the paper's guidance ablation (supp. table of
+    classifier-free guidance, rows 1-2): I dropped with probability 0.2; sample with --guidance."""
+    base = paper()
+    return dataclasses.replace(base, preset="paper_cfg",
+                               diffusion=dataclasses.replace(base.diffusion, cond_dropout=0.2))
+
+
+PRESETS = {"tiny": tiny, "paper": paper, "paper_cfg": paper_cfg}
 
 
 class ConfigError(ValueError):
