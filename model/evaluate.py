@@ -1,5 +1,12 @@
 """`model eval`: the paper's metrics on a test set, as best-of-N and mean ± std over N samples.
 
+What is scored is the 3D sample, as the paper's metrics are computed "by rendering 3D
+predictions" (supp.): the image metrics compare the observation set rendered from each sample's
+reconstructed surface (sphere-traced, ``sample(render_surface=True)``) and its shaded front with
+the truth, the 3D metrics its mesh. The generator's last prediction x0_bar is scored too, as
+separate ``x0bar_*`` metrics labelled as such (in the miniature the two differed by 6 dB on the
+back albedo).
+
 Ground truth comes from the test shards themselves: the rendered observation set (image
 metrics) and the example's 3D point samples (3D metrics): surface points and normals for
 Chamfer and normal consistency, and the labelled near-surface/uniform points for a volumetric
@@ -28,6 +35,8 @@ IMAGE_METRICS = {  # name -> higher is better
     "normal_front_angle": False, "normal_back_angle": False, "shaded_front_psnr": True, "shaded_front_ssim": True,
 }
 MESH_METRICS = {"chamfer_e3": False, "normal_consistency": True, "iou": True}
+X0BAR = "x0bar_"   # prefix of the image metrics of the generator's output (not a 3D sample)
+X0BAR_METRICS = {X0BAR + name: higher for name, higher in IMAGE_METRICS.items()}
 
 
 def _image_metrics(x0_pred, cond, shaded) -> dict:
@@ -74,11 +83,13 @@ def evaluate(model, cfg, shards, *, num_samples: int, steps: int, max_examples: 
                 break
             cond = conditioning_from_example(example, cfg.network.resolution, f"{path}:")
             result = sample(model, cfg, cond, num_samples=num_samples, steps=steps, render_every=render_every,
-                            seed=seed, mesh_resolution=mesh_resolution)
-            shaded = shaded_images(model, cond, result["x0"])
+                            seed=seed, mesh_resolution=mesh_resolution, render_surface=True)
+            surface, generated = result["x0_surface"], result["x0"]
+            shaded_surface, shaded_generated = shaded_images(model, cond, surface), shaded_images(model, cond, generated)
             samples = []
             for i in range(num_samples):
-                row = _image_metrics(result["x0"][i], cond, shaded[i])
+                row = _image_metrics(surface[i], cond, shaded_surface[i])
+                row.update({X0BAR + k: v for k, v in _image_metrics(generated[i], cond, shaded_generated[i]).items()})
                 row.update(_mesh_metrics(result["meshes"][i], example.points, seed + i))
                 samples.append(row)
             per_example[example.key] = {"samples": samples, "seconds_per_sample": result["seconds"]["per_sample"]}
@@ -91,7 +102,7 @@ def evaluate(model, cfg, shards, *, num_samples: int, steps: int, max_examples: 
 def _summary(per_example: dict) -> dict:
     """Per metric: best-of-N per example averaged over examples, and mean ± std over all samples."""
     out = {}
-    for name, higher in {**IMAGE_METRICS, **MESH_METRICS}.items():
+    for name, higher in {**IMAGE_METRICS, **MESH_METRICS, **X0BAR_METRICS}.items():
         best, values = [], []
         for entry in per_example.values():
             vals = [s[name] for s in entry["samples"] if s[name] is not None and np.isfinite(s[name])]
@@ -120,8 +131,13 @@ def markdown_table(report: dict) -> str:
         fmt(s[k]["best_of_n"]) if s[k] else "n/a" for _, k in columns) + " |"
     mean = "| mean ± std | | " + " | ".join(
         f"{s[k]['mean']:.3f} ± {s[k]['std']:.3f}" if s[k] else "n/a" for _, k in columns) + " |"
-    note = f"\nLPIPS: {report['lpips']}. {len(report['examples'])} examples, {report['steps']} DDIM steps."
-    return "\n".join([header, rule, best, mean]) + "\n" + note + "\n"
+    x0bar = lambda k: s.get(X0BAR + k)  # noqa: E731 - no 3D metrics: x0_bar is images only
+    generator = f"| x0_bar (generator output, best of N; not a 3D sample) | | " + " | ".join(
+        fmt(x0bar(k)["best_of_n"]) if x0bar(k) else "—" for _, k in columns) + " |"
+    note = (f"\nRows 1-2 score the 3D sample: its surface rendered (observation set, shaded front) and its mesh; "
+            f"row 3 the generator's last prediction x0_bar.\n"
+            f"LPIPS: {report['lpips']}. {len(report['examples'])} examples, {report['steps']} DDIM steps.")
+    return "\n".join([header, rule, best, mean, generator]) + "\n" + note + "\n"
 
 
 def write_report(report: dict, out: Path) -> None:

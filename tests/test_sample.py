@@ -15,7 +15,7 @@ from dataprep.synth import write_synth_inputs
 from model import cli
 from model.config import tiny
 from model.diffusion import Diffusion
-from model.sample import from_shard_example, load_model, make_denoiser, render_image, sample
+from model.sample import from_shard_example, load_model, make_denoiser, render_image, sample, shaded_images
 from model.samplers import FINAL_ONLY, ddim_sample, initial_noise
 from model.train import train
 
@@ -120,6 +120,20 @@ def test_eval_writes_json_and_a_paper_style_table(trained, tmp_path, capsys):
     assert report["lpips"].startswith("not computed")  # never a faked number
     table = (out / "metrics.md").read_text()
     assert "best of N = 2" in table and "mean ± std" in table and "Alb. B PSNR" in table
+    assert "x0_bar (generator output" in table
+    # The image metrics are the 3D sample's (issue 16): recomputed here from the surface rendered
+    # by sample(render_surface=True) with the same seeds; x0_bar's are the x0bar_* ones.
+    from model.evaluate import _image_metrics
+    model, cfg = load_model(checkpoint)
+    key = next(iter(report["examples"]))
+    cond = from_shard_example(root / "shards", key, cfg.network.resolution)
+    again = sample(model, cfg, cond, num_samples=2, steps=2, mesh_resolution=32, render_surface=True)
+    for i, row in enumerate(report["examples"][key]["samples"]):
+        surface = _image_metrics(again["x0_surface"][i], cond, shaded_images(model, cond, again["x0_surface"])[i])
+        generated = _image_metrics(again["x0"][i], cond, shaded_images(model, cond, again["x0"])[i])
+        for name in ("albedo_back_psnr", "normal_front_angle", "shaded_front_psnr"):
+            assert row[name] == pytest.approx(surface[name]) and row["x0bar_" + name] == pytest.approx(generated[name])
+        assert row["albedo_back_psnr"] != row["x0bar_albedo_back_psnr"]   # two different things were scored
 
 
 def test_render_surface_is_the_render_of_the_last_surface(trained):
