@@ -30,7 +30,7 @@ from .inputs import (HDRI_CHECKS, HdriCheck, Skipped, changed_inputs, check_hdri
                      scan_inventory, write_hdri_checks)
 from .jobs import JobSpec
 from .plan import Plan, make_plan
-from .shards import file_sha256, write_json_atomic
+from .shards import write_json_atomic
 from .worker import STAGES, finished_record, render_shard
 
 JOB_FILE = "job.json"
@@ -73,8 +73,8 @@ def _init_worker(threads: int) -> None:
     dr.set_thread_count(max(1, threads))
 
 
-def manifest_header(plan: Plan, scans_root: Path, hdri_root: Path | None, hdri_checks: list[HdriCheck] = (),
-                    skipped: list[Skipped] = ()) -> dict:
+def manifest_header(plan: Plan, scans_root: Path, hdri_root: Path | None, hdri_checks: list[HdriCheck],
+                    skipped: list[Skipped]) -> dict:
     """Everything the manifest says besides the shards: job, plan, every input (used, refused as
     ``input_failures``, skipped with its reason), software."""
     sha = {c.path: c.sha256 for c in hdri_checks}
@@ -84,7 +84,7 @@ def manifest_header(plan: Plan, scans_root: Path, hdri_root: Path | None, hdri_c
         "inputs": {"scans_root": str(scans_root), "hdri_root": str(hdri_root) if hdri_root else None,
                    "scans": {s.scan_id: {"mesh": str(s.mesh.relative_to(scans_root)) if s.mesh else None}
                              for s in plan.scans},
-                   "hdris": {hdri_id(p): {"file": str(p.relative_to(hdri_root)), "sha256": sha.get(p) or file_sha256(p)}
+                   "hdris": {hdri_id(p): {"file": str(p.relative_to(hdri_root)), "sha256": sha[p]}
                              for p in plan.hdris},
                    "skipped": [asdict(s) for s in skipped]},
         "input_failures": [hdri_failure(c, hdri_root) for c in hdri_checks if c.problem is not None],

@@ -20,7 +20,7 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from .hdri import HDRI_SUFFIXES, discover_hdris, hdri_id, load_environment
+from .hdri import HDRI_SUFFIXES, hdri_id, load_environment
 from .scan import ScanError
 from .scans import MESH_EXTS, SIDECAR, discover_scans, ScanSource
 from .shards import file_sha256, write_json_atomic
@@ -89,17 +89,21 @@ def scan_inventory(root: Path) -> tuple[list[ScanSource], list[Skipped]]:
 
 
 def hdri_inventory(root: Path) -> tuple[list[Path], list[Skipped]]:
-    """The HDRI files under `root` (recursively, as ``hdri.discover_hdris``) and every other file, skipped."""
+    """The HDRI files under `root` (recursively, sorted as ``hdri.discover_hdris``) and every other
+    file, skipped: hidden ones (also hidden .exr, such as macOS's ._sky.exr) and non-HDRI files."""
     root = Path(root)
-    candidates = discover_hdris(root)
-    hidden = [p for p in candidates if any(part.startswith(".") for part in p.relative_to(root).parts)]
-    skipped = [Skipped("hdri", str(p.relative_to(root)), "hidden") for p in hidden]
-    for path in sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() not in HDRI_SUFFIXES):
+    if not root.is_dir():
+        raise ScanError(root, "HDRI folder does not exist")
+    hdris, skipped = [], []
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
         relative = path.relative_to(root)
-        hidden_file = any(part.startswith(".") for part in relative.parts)
-        skipped.append(Skipped("hdri", str(relative), "hidden" if hidden_file else
-                               f"not an HDRI ({', '.join(HDRI_SUFFIXES)})"))
-    return [p for p in candidates if p not in hidden], sorted(skipped, key=lambda s: s.path)
+        if any(part.startswith(".") for part in relative.parts):
+            skipped.append(Skipped("hdri", str(relative), "hidden"))
+        elif path.suffix.lower() in HDRI_SUFFIXES:
+            hdris.append(path)
+        else:
+            skipped.append(Skipped("hdri", str(relative), f"not an HDRI ({', '.join(HDRI_SUFFIXES)})"))
+    return hdris, skipped
 
 
 def _stat(path: Path) -> tuple[int, int]:
