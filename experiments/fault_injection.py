@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from dataprep.synth import write_synth_hdri, write_synth_person
+from dataprep.verify import verify_dataset
 from experiments.bad_inputs import HDRI_FAULTS, ROOT_FAULTS, SCAN_FAULTS, write_bad_hdri, write_bad_scan, write_root_junk
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -203,6 +204,7 @@ def run(out: Path, size: str = "test", seed: int = 0, log=print) -> dict:
         "kills": kills, "changed_scan": refusal,
         "shards": len(digests), "shards_identical_to_uninterrupted": sum(digests[n] == reference.get(n) for n in digests),
         "datasets_identical": digests == reference,
+        "verify_problems": len(verify_dataset(data).problems),       # dataprep verify on the resumed dataset
         "exit_codes": {"final": code, "resume": resume_code, "uninterrupted": reference_code},
         "seconds": {"inputs": round(inputs_seconds, 1), "interrupted_runs": round(interrupted_seconds, 1),
                     "resume_with_nothing_to_do": round(resume_seconds, 2),

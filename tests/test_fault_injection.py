@@ -20,4 +20,5 @@ def test_fault_injection_test_size(tmp_path):
     assert changed["shards_unchanged_by_the_refused_run"]
     assert set(changed["rerendered_by_completed_runs"]) <= {changed["shard"]}   # only that shard, if any run saw it
     assert result["datasets_identical"] and result["shards"] == result["shards_identical_to_uninterrupted"]
+    assert result["verify_problems"] == 0
     assert result["exit_codes"] == {"final": 1, "resume": 1, "uninterrupted": 1}   # the bad scans' failures
