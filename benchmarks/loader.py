@@ -84,7 +84,8 @@ def decode_steps(shards: list[Path]) -> dict:
             steps["npz + json decode"].append(time.perf_counter() - start)
             example = decode_members(shard, key, members, planar=True)
             start = time.perf_counter()
-            example_tensors(example, resolution=cfg.network.resolution, surface_points=cfg.loss.surface_points,
+            example_tensors(example, resolution=cfg.network.resolution, depth_scale_m=cfg.observations.depth_scale_m,
+                            surface_points=cfg.loss.surface_points,
                             near_points=cfg.loss.near_points)
             steps["model tensors"].append(time.perf_counter() - start)
     return {name: round(1000 * statistics.median(v), 2) for name, v in steps.items()}

@@ -33,7 +33,7 @@ def main() -> None:
                         help="render every K steps; 0 = final only")
     args = parser.parse_args()
     model, cfg = load_model(args.checkpoint)
-    cond = from_shard_example(args.shards, args.key, cfg.network.resolution)
+    cond = from_shard_example(args.shards, args.key, cfg)
     rows = {}
     for every in args.strategies:
         result = sample(model, cfg, cond, num_samples=1, steps=args.steps, render_every=every,

@@ -60,6 +60,7 @@ EVAL_THREADS = 2
 RESPONSE_STEPS = (100, 300, 500)         # t of the x_t-response probe (cosine: abar_t 0.97, 0.79, 0.49)
 RESPONSE_DRAWS = 8                      # noise draws per test input and t
 BEST_OF = (1, 5, 10)
+MODELS = ("diffusion", "deterministic")
 
 
 @dataclass(frozen=True)
@@ -85,9 +86,35 @@ PRESETS = {
 }
 
 
-def model_configs(preset: Preset) -> dict[str, model_config.Config]:
-    """The tiny config at the preset's resolution and budget, and its deterministic ablation."""
-    base = model_config.tiny()
+def _first_wave(depth_scale_m: float, loss_average: str):
+    """The first wave's loss setup (no mask term) with the given depth scale and x0 averaging."""
+    def change(c):
+        c = dataclasses.replace(c, observations=dataclasses.replace(c.observations, depth_scale_m=depth_scale_m,
+                                                                    loss_average=loss_average))
+        return dataclasses.replace(c, loss=dataclasses.replace(c.loss, mask=0.0))
+    return change
+
+
+# The geometry table's hypotheses (docs/ambiguity.md, "The geometry factor"), one change at a time:
+# name -> (change of the experiment's config, what it is). The first four form a chain from the first
+# wave's observation representation to today's default; the last two each change the default once.
+VARIANTS = {
+    "first_wave": (_first_wave(1.0, "channel"),
+                   "depth over 1 m, x0 losses per channel, no mask term (the first wave's; shading in sRGB as today)"),
+    "depth_scale": (_first_wave(0.25, "channel"), "first_wave + depth over 0.25 m"),
+    "type_average": (_first_wave(0.25, "type"), "depth_scale + x0 losses per observation type"),
+    "default": (lambda c: c, "type_average + the mask term (weight 0.2): today's defaults"),
+    "min_snr": (lambda c: dataclasses.replace(c, diffusion=dataclasses.replace(c.diffusion, loss_weighting="min_snr")),
+                "default + min-SNR-5 weighting of the x0 losses over t"),
+    "wide": (lambda c: dataclasses.replace(c, network=dataclasses.replace(c.network, feature_dim=64, f_hidden=128)),
+             "default + twice the feature width (g's features 64, f's MLP 128)"),
+}
+
+
+def model_configs(preset: Preset, variant: str = "default") -> dict[str, model_config.Config]:
+    """The tiny config at the preset's resolution and budget, changed by the variant, and its
+    deterministic ablation."""
+    base = VARIANTS[variant][0](model_config.tiny())
     base = dataclasses.replace(
         base, network=dataclasses.replace(base.network, resolution=preset.resolution),
         render=dataclasses.replace(base.render, patch=preset.render_patch),
@@ -153,12 +180,12 @@ def _train_one(name: str, cfg, shards: Path, run: Path, threads: int) -> None:
         record.write_text(json.dumps(spent))
 
 
-def train_models(out: Path, preset: Preset, log) -> dict:
+def train_models(out: Path, preset: Preset, log, variant: str = "default", names=MODELS) -> dict:
     """Train both models side by side, one process each (resuming a killed run). Two single-
     threaded trainings beat two after one another with two threads: these small networks
     scale badly across threads (measured at 32 px, patch 8: 13-14 examples/s per process with
     1 thread each, 11.9 for one process with 2 threads). Each uses TRAIN_THREADS threads."""
-    configs = model_configs(preset)
+    configs = {name: cfg for name, cfg in model_configs(preset, variant).items() if name in names}
     threads = TRAIN_THREADS
     context = multiprocessing.get_context("spawn")
     workers = {name: context.Process(target=_train_one, args=(name, cfg, out / "data" / "train", out / "runs" / name,
@@ -180,12 +207,12 @@ def train_models(out: Path, preset: Preset, log) -> dict:
     return timing
 
 
-def load_test_inputs(out: Path, resolution: int) -> dict:
+def load_test_inputs(out: Path, cfg) -> dict:
     """mode -> Conditioning of that person's test view (its own image and its own true x0)."""
     conds = {}
     for path in expand_shards(out / "data" / "test"):
         for example in read_shard(path):
-            conds[example.meta["scan"]["id"].removeprefix("back_")] = conditioning_from_example(example, resolution)
+            conds[example.meta["scan"]["id"].removeprefix("back_")] = conditioning_from_example(example, cfg)
     missing = set(modes.MODES) - set(conds)
     if missing:
         raise RuntimeError(f"{out / 'data' / 'test'}: no test view of {sorted(missing)}")
@@ -194,6 +221,13 @@ def load_test_inputs(out: Path, resolution: int) -> dict:
 
 def channels_last(x: torch.Tensor) -> np.ndarray:
     return losses.channels_last(x).numpy()
+
+
+def observations(x: torch.Tensor, cfg) -> np.ndarray:
+    """Observation sets (B, 14, H, W) in the model's units -> channels last in experiments.modes'
+    analysis units (depth over 1 m whatever cfg.observations.depth_scale_m), so that coordinates
+    and distances of models with different depth normalisations compare."""
+    return modes.analysis_units(channels_last(x), cfg.observations.depth_scale_m)
 
 
 def ambiguity_check(conds: dict, truth: dict, mask: np.ndarray) -> dict:
@@ -239,13 +273,15 @@ def sampling_seed(preset: Preset, index: int) -> int:
     return 1_000_003 * preset.seed + index
 
 
-def evaluate(out: Path, preset: Preset, log) -> dict:
+def evaluate(out: Path, preset: Preset, log, names=MODELS) -> dict:
+    """Everything of results.json; with ``names`` = ("diffusion",) (a hypothesis run) the
+    deterministic baseline and the render strategies are left out."""
     torch.set_num_threads(EVAL_THREADS)
     torch.manual_seed(preset.seed)
-    models = {name: load_model(out / "runs" / name / "checkpoint.pt")[0] for name in ("diffusion", "deterministic")}
+    models = {name: load_model(out / "runs" / name / "checkpoint.pt")[0] for name in names}
     cfg = models["diffusion"].cfg
-    conds = load_test_inputs(out, preset.resolution)
-    truth = {name: channels_last(c.x0)[0] for name, c in conds.items()}
+    conds = load_test_inputs(out, cfg)
+    truth = {name: observations(c.x0, cfg)[0] for name, c in conds.items()}
     mask = conds[modes.MODES[0]].mask[0, 0].numpy() > 0
     report = {"preset": dataclasses.asdict(preset), "ambiguity": ambiguity_check(conds, truth, mask),
               "regions": {f: int(modes.factor_region(truth, mask, f).sum()) for f in modes.FACTORS},
@@ -253,10 +289,10 @@ def evaluate(out: Path, preset: Preset, log) -> dict:
 
     # Deterministic baseline: one answer per input (x_t = 0, t = T).
     deterministic, det_x = {}, {}
-    for case, cond in conds.items():
+    for case, cond in conds.items() if "deterministic" in models else ():
         result = sample(models["deterministic"], models["deterministic"].cfg, cond, num_samples=1, steps=1,
                         mesh_resolution=preset.mesh_resolution, render_surface=True)
-        det_x[case] = {kind: channels_last(result[key])[0] for kind, key in KINDS.items()}
+        det_x[case] = {kind: observations(result[key], cfg)[0] for kind, key in KINDS.items()}
         deterministic[case] = {kind: analyse(det_x[case][kind], truth, case, mask) for kind in KINDS}
     report["deterministic"] = deterministic
 
@@ -266,7 +302,7 @@ def evaluate(out: Path, preset: Preset, log) -> dict:
         start = time.perf_counter()
         result = sample(models["diffusion"], cfg, cond, num_samples=preset.samples, steps=preset.ddim_steps,
                         render_every=0, seed=sampling_seed(preset, 1000 * k), mesh_resolution=preset.mesh_resolution, render_surface=True)
-        samples_x[case] = {kind: channels_last(result[key]) for kind, key in KINDS.items()}
+        samples_x[case] = {kind: observations(result[key], cfg) for kind, key in KINDS.items()}
         per_case[case] = {"samples": [{kind: analyse(samples_x[case][kind][i], truth, case, mask) for kind in KINDS}
                                       for i in range(preset.samples)],
                           "seconds_per_sample": result["seconds"]["per_sample"],
@@ -275,7 +311,10 @@ def evaluate(out: Path, preset: Preset, log) -> dict:
     report["diffusion"] = per_case
     report["summary"] = {kind: summarise(per_case, deterministic, kind) for kind in KINDS}
     report["best_of_n"] = {kind: best_of_n_table(per_case, kind) for kind in KINDS}
+    report["per_input"] = per_input_coverage(per_case)
     report["xt_response"] = xt_response(models["diffusion"], cfg, conds, truth, mask, preset)
+    if "deterministic" not in models:
+        return report
     report["strategies"] = compare_strategies(models["diffusion"], cfg, conds, truth, mask, preset, log)
     figures.write_all(out / "figures", channels_last(conds[modes.MODES[0]].image)[0], truth, mask, det_x, samples_x,
                       report)
@@ -297,12 +336,34 @@ def summarise(per_case: dict, deterministic: dict, kind: str) -> dict:
         "shape_fraction_pack": sum(s["lambda"]["shape"] > 0.5 for s in samples) / len(samples),
         "diffusion_nearest_rmse": float(np.mean([s["nearest_rmse"] for s in samples])),
         "diffusion_mean_rmse": float(np.mean([s["mean_rmse"] for s in samples])),
-        "deterministic_nearest_rmse": float(np.mean([d["nearest_rmse"] for d in dets])),
-        "deterministic_mean_rmse": float(np.mean([d["mean_rmse"] for d in dets])),
-        "deterministic_lambda": {f: float(np.mean([d["lambda"][f] for d in dets])) for f in modes.FACTORS},
+        "deterministic_nearest_rmse": float(np.mean([d["nearest_rmse"] for d in dets])) if dets else None,
+        "deterministic_mean_rmse": float(np.mean([d["mean_rmse"] for d in dets])) if dets else None,
+        "deterministic_lambda": {f: float(np.mean([d["lambda"][f] for d in dets])) if dets else None
+                                 for f in modes.FACTORS},
         "variance": {name: {side: float(np.mean([v[name][side] for v in variances])) for side in ("front", "back", "ratio")}
                      for name in variances[0]},
     }
+
+
+GOAL_FRACTION = 0.25    # issue 16: each back shape and each colour in at least a quarter of every input's samples
+
+
+def per_input_coverage(per_case: dict) -> dict:
+    """Per test input and observation kind, the fraction of its samples on each side of each factor
+    (within modes.TOLERANCE of that end), and whether every input reaches GOAL_FRACTION on all four
+    sides: samples of both back shapes and both colours for every input."""
+    out = {}
+    for kind in KINDS:
+        rows = {}
+        for case, entry in per_case.items():
+            samples = [s[kind] for s in entry["samples"]]
+            rows[case] = {f"{factor}_{value}": sum(modes.side(s["lambda"][factor]) == end for s in samples) / len(samples)
+                          for factor in modes.FACTORS for end, value in enumerate(modes.FACTOR_VALUES[factor])}
+        out[kind] = {"inputs": rows,
+                     "goal_met": all(v >= GOAL_FRACTION for row in rows.values() for v in row.values()),
+                     "min_shape_side": min(min(r["shape_plain"], r["shape_pack"]) for r in rows.values()),
+                     "min_colour_side": min(min(r["colour_blue"], r["colour_red"]) for r in rows.values())}
+    return out
 
 
 def best_of_n_table(per_case: dict, kind: str) -> dict:
@@ -321,11 +382,12 @@ def best_of_n_table(per_case: dict, kind: str) -> dict:
 
 @torch.no_grad()
 def xt_response(model, cfg, conds: dict, truth: dict, mask: np.ndarray, preset: Preset) -> dict:
-    """Does h's x0_bar follow the back colour that x_t carries? For each test input, x_t is drawn from
-    q(x_t | x0) of that input's own true observation set (RESPONSE_DRAWS noise draws at each t of
-    RESPONSE_STEPS) and the colour coordinate of generate's x0_bar is measured. ``response`` is the
-    mean coordinate given a red back in x_t minus the mean given a blue one: 0 for a generator that
-    ignores x_t (the deterministic ablation never sees it), 1 for one that reads the colour exactly.
+    """Does h's x0_bar follow the back colour (and shape) that x_t carries? For each test input, x_t is
+    drawn from q(x_t | x0) of that input's own true observation set (RESPONSE_DRAWS noise draws at
+    each t of RESPONSE_STEPS) and the coordinates of generate's x0_bar are measured. ``response`` is
+    the mean colour coordinate given a red back in x_t minus the mean given a blue one: 0 for a
+    generator that ignores x_t (the deterministic ablation never sees it), 1 for one that reads the
+    colour exactly; ``shape_response`` the same for the shape factor (pack minus plain).
     This is the mechanism that lets sampling commit to either colour; unlike the sampled fractions it
     is a smooth function of the weights (docs/ambiguity.md, "The CI version")."""
     diffusion = Diffusion(cfg.diffusion)
@@ -339,12 +401,13 @@ def xt_response(model, cfg, conds: dict, truth: dict, mask: np.ndarray, preset: 
             t = torch.full((RESPONSE_DRAWS,), t_value, dtype=torch.long)
             x_t = diffusion.q_sample(x0, t, m, torch.randn(x0.shape, generator=generator))
             features, _, _ = model.features(x_t, cond.image.expand(RESPONSE_DRAWS, -1, -1, -1), t)
-            x0_bar = channels_last(model.generate(features, t))
-            coords[case] = [modes.coordinate(x, truth, mask, "colour") for x in x0_bar]
-        blue = [v for case in ("plain_blue", "pack_blue") for v in coords[case]]
-        red = [v for case in ("plain_red", "pack_red") for v in coords[case]]
-        rows[str(t_value)] = {"colour_given_blue": float(np.mean(blue)), "colour_given_red": float(np.mean(red)),
-                              "response": float(np.mean(red) - np.mean(blue))}
+            x0_bar = observations(model.generate(features, t), cfg)
+            coords[case] = {factor: [modes.coordinate(x, truth, mask, factor) for x in x0_bar] for factor in modes.FACTORS}
+        given = lambda factor, cases: float(np.mean([v for case in cases for v in coords[case][factor]]))  # noqa: E731
+        blue, red = given("colour", ("plain_blue", "pack_blue")), given("colour", ("plain_red", "pack_red"))
+        plain, pack = given("shape", ("plain_blue", "plain_red")), given("shape", ("pack_blue", "pack_red"))
+        rows[str(t_value)] = {"colour_given_blue": blue, "colour_given_red": red, "response": red - blue,
+                              "shape_given_plain": plain, "shape_given_pack": pack, "shape_response": pack - plain}
     return rows
 
 
@@ -355,7 +418,7 @@ def compare_strategies(model, cfg, conds, truth, mask, preset: Preset, log) -> d
     for label, every in STRATEGIES.items():
         result = sample(model, cfg, conds[case], num_samples=preset.strategy_samples, steps=preset.ddim_steps,
                         render_every=every, seed=sampling_seed(preset, 77), mesh_resolution=preset.mesh_resolution, render_surface=True)
-        xs = channels_last(result["x0_surface"])
+        xs = observations(result["x0_surface"], cfg)
         rows = [placement(x, truth, mask) for x in xs]
         # Back albedo error to the nearest mode (albedo units, [0, 1]): the back is ambiguous, so
         # the right target is whichever mode the sample chose; front albedo against the truth.
@@ -372,6 +435,20 @@ def compare_strategies(model, cfg, conds, truth, mask, preset: Preset, log) -> d
     return out
 
 
+def link_data(out: Path, source: Path) -> None:
+    """A hypothesis run trains on the data of another run (same preset): out/inputs and out/data
+    become links to source's, which must be complete (run that one first)."""
+    for name in ("inputs", "data"):
+        target, link = (Path(source) / name).resolve(), out / name
+        if not (target / "done" if name == "inputs" else target / "train" / "manifest.json").exists():
+            raise SystemExit(f"--data-from {source}: its {name} are not complete; run it first")
+        if link.is_symlink() and link.resolve() == target:
+            continue
+        if link.exists() or link.is_symlink():
+            raise SystemExit(f"{link} exists and is not a link to {target}")
+        link.symlink_to(target, target_is_directory=True)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="full")
@@ -379,6 +456,12 @@ def main(argv=None) -> int:
     parser.add_argument("--train-steps", type=int, default=None, help="override the preset's training budget")
     parser.add_argument("--seed", type=int, default=None,
                         help="training and sampling seed (default 0; the rendered data do not change)")
+    parser.add_argument("--variant", choices=sorted(VARIANTS), default="default",
+                        help="a geometry-table hypothesis (docs/ambiguity.md): one config change")
+    parser.add_argument("--hypothesis", action="store_true",
+                        help="train and score the diffusion model only (no baseline, no render strategies)")
+    parser.add_argument("--data-from", type=Path, default=None,
+                        help="use the rendered inputs and data of this earlier run of the same preset")
     args = parser.parse_args(argv)
     preset = PRESETS[args.preset]
     if args.train_steps is not None:
@@ -389,10 +472,16 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     log = lambda message: print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)  # noqa: E731
     start = time.perf_counter()
-    scans, hdri = make_inputs(out)
-    render_seconds = render(out, preset, scans, hdri, log)
-    training = train_models(out, preset, log)
-    report = evaluate(out, preset, log)
+    names = ("diffusion",) if args.hypothesis else MODELS
+    if args.data_from is not None:
+        link_data(out, args.data_from)
+        render_seconds = "shared with " + str(args.data_from)
+    else:
+        scans, hdri = make_inputs(out)
+        render_seconds = render(out, preset, scans, hdri, log)
+    training = train_models(out, preset, log, args.variant, names)
+    report = evaluate(out, preset, log, names)
+    report["variant"] = {"name": args.variant, "what": VARIANTS[args.variant][1]}
     report["seconds"] = {"render": render_seconds, "training": training,
                          "this_run_total": round(time.perf_counter() - start, 1)}
     report["machine"] = machine.describe()

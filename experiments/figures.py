@@ -136,6 +136,8 @@ KIND_TITLES = {"surface": "reconstructed surface (rendered)", "generated": "gene
 def markdown_report(report: dict) -> str:
     preset = report["preset"]
     lines = [f"Preset: {', '.join(f'{k} {v}' for k, v in preset.items())}.", ""]
+    if "variant" in report:
+        lines += [f"Variant: `{report['variant']['name']}` ({report['variant']['what']}).", ""]
     a = report["ambiguity"]
     lines += [f"Inputs: masks identical {a['masks_identical']}, front maps max |difference| "
               f"{a['front_maps_max_abs_difference']:.3g}, conditioning images RMS difference {a['image_rms_difference']:.3f} "
@@ -157,21 +159,34 @@ def markdown_report(report: dict) -> str:
               "|---|---|---|---|---|---|"]
     for kind in kinds:
         s = report["summary"][kind]
-        lines += [f"| {KIND_TITLES[kind]} | deterministic | {_f(s['deterministic_nearest_rmse'])} | "
+        if s["deterministic_nearest_rmse"] is not None:
+            lines += [f"| {KIND_TITLES[kind]} | deterministic | {_f(s['deterministic_nearest_rmse'])} | "
                   f"{_f(s['deterministic_mean_rmse'])} | {_f(s['deterministic_lambda']['colour'], 2)} | "
-                  f"{_f(s['deterministic_lambda']['shape'], 2)} |",
-                  f"| {KIND_TITLES[kind]} | diffusion (per sample) | {_f(s['diffusion_nearest_rmse'])} | "
+                  f"{_f(s['deterministic_lambda']['shape'], 2)} |"]
+        lines += [f"| {KIND_TITLES[kind]} | diffusion (per sample) | {_f(s['diffusion_nearest_rmse'])} | "
                   f"{_f(s['diffusion_mean_rmse'])} | | |"]
     lines += ["", "**Variance over samples**, front vs back (mean over the mask and the test inputs):", "",
               "| observations | layers | front | back | back / front |", "|---|---|---|---|---|"]
     for kind in kinds:
         lines += [f"| {KIND_TITLES[kind]} | {name} | {v['front']:.2e} | {v['back']:.2e} | {v['ratio']:.1f} |"
                   for name, v in report["summary"][kind]["variance"].items()]
+    if "per_input" in report:
+        lines += ["", "**Per test input** (fraction of its samples within the tolerance of each end of each factor; "
+                  "the goal: every input has each back shape and each colour in at least 25% of its samples):", "",
+                  "| observations | input | plain | pack | blue | red |", "|---|---|---|---|---|---|"]
+        for kind, block in report["per_input"].items():
+            for case, row in block["inputs"].items():
+                lines.append(f"| {KIND_TITLES[kind]} | {case} | {_f(row['shape_plain'], 2)} | {_f(row['shape_pack'], 2)} | "
+                             f"{_f(row['colour_blue'], 2)} | {_f(row['colour_red'], 2)} |")
+            lines.append(f"| {KIND_TITLES[kind]} | goal met | {block['goal_met']} | | | |")
     if "xt_response" in report:
         lines += ["", "**Does x0_bar follow the back colour in x_t?** (colour coordinate of generate's x0_bar for x_t drawn "
                   "from each test input's own x0; response = given red - given blue: 0 ignores x_t, 1 reads it exactly):", "",
-                  "| t | given a blue back | given a red back | response |", "|---|---|---|---|"]
-        lines += [f"| {t} | {row['colour_given_blue']:.2f} | {row['colour_given_red']:.2f} | {row['response']:.2f} |"
+                  "| t | given a blue back | given a red back | response | shape given plain | given pack | shape response |",
+                  "|---|---|---|---|---|---|---|"]
+        lines += [f"| {t} | {row['colour_given_blue']:.2f} | {row['colour_given_red']:.2f} | {row['response']:.2f} | "
+                  f"{_f(row.get('shape_given_plain'), 2)} | {_f(row.get('shape_given_pack'), 2)} | "
+                  f"{_f(row.get('shape_response'), 2)} |"
                   for t, row in report["xt_response"].items()]
     ns = [int(key.removeprefix("best_of_")) for key in next(iter(report["best_of_n"][kinds[0]].values())) if key != "mean"]
     lines += ["", "**Best of N** (each input's own back is the truth; mean over inputs; PSNR in dB, angles in degrees):", "",
@@ -181,15 +196,17 @@ def markdown_report(report: dict) -> str:
         for name, row in report["best_of_n"][kind].items():
             lines.append(f"| {KIND_TITLES[kind]} | {name} | " + " | ".join(_f(row[f"best_of_{n}"], 2) for n in ns) +
                          f" | {_f(row['mean'], 2)} |")
-    st = report["strategies"]
-    lines += ["", "**Render strategies** (first test input, same seeds; quality of the reconstructed surface):", "",
-              "| strategy | render passes | s / sample | back albedo RMSE to nearest mode | front albedo PSNR | valid |",
-              "|---|---|---|---|---|---|"]
-    for label, row in st.items():
-        if isinstance(row, dict):
-            lines.append(f"| {label} | {row['render_passes']} | {row['seconds_per_sample']:.2f} | "
-                         f"{row['back_albedo_rmse_nearest_mode']:.3f} | {row['albedo_front_psnr']:.2f} | {row['valid_fraction']:.2f} |")
-    lines += ["", f"every step / final only: {st['speedup_final_only_vs_every_step']:.1f}x", ""]
+    st = report.get("strategies")
+    if st is not None:
+        lines += ["", "**Render strategies** (first test input, same seeds; quality of the reconstructed surface):", "",
+                  "| strategy | render passes | s / sample | back albedo RMSE to nearest mode | front albedo PSNR | valid |",
+                  "|---|---|---|---|---|---|"]
+        for label, row in st.items():
+            if isinstance(row, dict):
+                lines.append(f"| {label} | {row['render_passes']} | {row['seconds_per_sample']:.2f} | "
+                             f"{row['back_albedo_rmse_nearest_mode']:.3f} | {row['albedo_front_psnr']:.2f} | "
+                             f"{row['valid_fraction']:.2f} |")
+        lines += ["", f"every step / final only: {st['speedup_final_only_vs_every_step']:.1f}x", ""]
     if "seconds" in report:
         t = report["seconds"]
         lines += [f"Render seconds: {t['render']}; training: " + ", ".join(

@@ -10,7 +10,11 @@ along the line between the two modes' observations, over the pixels where they d
 (colour: back albedo; shape: back normals and back depth). A sample is *valid* when both of its
 coordinates are within TOLERANCE of 0 or 1 (near a mode, not in between: a blurry mean scores
 0.5) and then matches the mode at the corner it is near. Everything here works on observation
-sets in the model's normalised units, channels last (H, W, 14), and a boolean mask (H, W).
+sets channels last (H, W, 14) in *analysis units* and a boolean mask (H, W): the model's
+normalised units with depth over ANALYSIS_DEPTH_SCALE_M (1 m, the first wave's normalisation;
+``analysis_units`` converts), so that the coordinates of models trained with different
+``observations.depth_scale_m`` are the same measurement. (Lambda itself does not depend on the
+depth unit for depth alone, but the shape factor weighs normals against depth.)
 """
 from __future__ import annotations
 
@@ -28,6 +32,16 @@ FACTORS = {  # factor -> (channels, mode pairs averaged into the "0" and "1" end
     "shape": (np.r_[NORMALS[1], DEPTHS[1]], (("plain_blue", "plain_red"), ("pack_blue", "pack_red"))),
 }
 FACTOR_VALUES = {"colour": ("blue", "red"), "shape": ("plain", "pack")}
+ANALYSIS_DEPTH_SCALE_M = 1.0
+
+
+def analysis_units(x: np.ndarray, depth_scale_m: float) -> np.ndarray:
+    """Observation sets (..., 14) with depth in units of depth_scale_m -> depth in units of
+    ANALYSIS_DEPTH_SCALE_M (depth is z - z_ref over the scale: rescaling is exact)."""
+    out = np.array(x, dtype=np.float32, copy=True)
+    for s in DEPTHS:
+        out[..., s] *= depth_scale_m / ANALYSIS_DEPTH_SCALE_M
+    return out
 
 
 def factor_ends(modes: dict[str, np.ndarray], factor: str) -> tuple[np.ndarray, np.ndarray]:

@@ -16,6 +16,7 @@ import numpy as np
 
 from dataprep.exr import ExrError, read_example
 from dataprep.schema import LAYERS_BY_NAME, OBSERVATION_CHANNELS, OBSERVATION_LAYERS, observation_set
+from model.config import DEFAULT_MESH_RESOLUTION
 
 
 def inspect(path: Path) -> str:
@@ -64,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance weight w (1 = none; docs/model.md)")
     p.add_argument("--eta", type=float, default=0.0, help="DDIM eta (0 = deterministic given the seed)")
     p.add_argument("--seed", type=int, default=0, help="sample i uses seed + i")
-    p.add_argument("--mesh-resolution", type=int, default=128, help="marching-cubes grid (256 or 512 for final meshes)")
+    p.add_argument("--mesh-resolution", type=int, default=DEFAULT_MESH_RESOLUTION,
+                   help="marching-cubes grid of the final mesh (default %(default)s; 512 as the paper)")
     p.add_argument("--out", type=Path, required=True)
 
     p = commands.add_parser("eval", help="the paper's metrics on test shards, best-of-N and mean ± std")
@@ -73,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num-samples", type=int, default=5)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--max-examples", type=int, default=None)
-    p.add_argument("--mesh-resolution", type=int, default=128)
+    p.add_argument("--mesh-resolution", type=int, default=DEFAULT_MESH_RESOLUTION,
+                   help="marching-cubes grid of the scored meshes (default %(default)s; 512 as the paper)")
     p.add_argument("--strategies", action="store_true",
                    help="also time render every 1, 10, 25 steps and final only (the paper's Table 1)")
     p.add_argument("--out", type=Path, required=True, help="metrics.json, metrics.md and per-example samples")
@@ -101,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.key is not None:
                 if args.shards is None:
                     raise ValueError("--key needs --shards")
-                cond = from_shard_example(args.shards, args.key, resolution)
+                cond = from_shard_example(args.shards, args.key, cfg)
             else:
                 cond = from_photo(args.image, args.mask, resolution)
             render_every = 0 if args.render_every == "final" else int(args.render_every)

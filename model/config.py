@@ -13,6 +13,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 
+# Marching-cubes grid of the final mesh of `model sample` / `model eval` (coarse-to-fine from 32^3,
+# model.meshing); the paper extracts at 512^3 (--mesh-resolution 512).
+DEFAULT_MESH_RESOLUTION = 256
+
+
 @dataclass(frozen=True)
 class NetworkConfig:
     resolution: int = 64                 # training image size (pixels, square); must equal the shards' resolution
@@ -29,6 +34,17 @@ class NetworkConfig:
 
 
 @dataclass(frozen=True)
+class ObservationConfig:
+    # How the observation set x0 is represented (model.normalise) and which parts of it are diffused.
+    depth_scale_m: float = 0.25          # metres of depth per normalised unit around z_ref (first wave: 1.0)
+    albedo: bool = True                  # diffuse A^F (and A^B): the paper's observation-set ablation switches
+    normals: bool = True                 # diffuse N^F (and N^B)
+    depth: bool = True                   # diffuse D^F (and D^B)
+    back: bool = True                    # the back maps too (False: front only)
+    loss_average: str = "type"           # "type": albedo, normals, depth weigh equally in x0 losses; "channel": per channel
+
+
+@dataclass(frozen=True)
 class DiffusionConfig:
     timesteps: int = 1000                # T
     schedule: str = "linear"             # "linear" (DDPM betas 1e-4 .. 2e-2) or "cosine" (Nichol & Dhariwal)
@@ -36,6 +52,8 @@ class DiffusionConfig:
     beta_end: float = 2e-2               # linear schedule
     cond_dropout: float = 0.0            # probability of dropping I (classifier-free guidance; paper_cfg: 0.2)
     deterministic: bool = False          # ablation (PHORHUM-like): no diffusion input, x_t = 0 and t = T always
+    loss_weighting: str = "none"         # x0 losses over t: "none" (the paper) or "min_snr" (Hang et al. 2023: min(SNR_t, gamma) / gamma)
+    min_snr_gamma: float = 5.0           # gamma of "min_snr"
 
 
 @dataclass(frozen=True)
@@ -60,6 +78,7 @@ class LossConfig:
     near_inout: float = 0.2
     near_albedo: float = 0.2
     eikonal: float = 0.05
+    mask: float = 0.2                    # not in the paper's table: IDR's mask term on the patch's rays that miss or lie outside the mask (0: off)
     inout_sharpness: float = 50.0        # BCE logit = -sharpness * d (d in normalised units; inside d < 0)
     surface_points: int = 512            # on-surface points drawn per example and step
     near_points: int = 512               # near-surface points drawn per example and step
@@ -86,6 +105,7 @@ class TrainConfig:
 class Config:
     preset: str = "tiny"
     network: NetworkConfig = field(default_factory=NetworkConfig)
+    observations: ObservationConfig = field(default_factory=ObservationConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -158,9 +178,47 @@ def _override(cls, base, values: dict, where: str):
     return dataclasses.replace(base, **changes)
 
 
+def _check(cfg: Config, where: str) -> Config:
+    if cfg.diffusion.loss_weighting not in ("none", "min_snr"):
+        raise ConfigError(f"{where}.diffusion.loss_weighting: {cfg.diffusion.loss_weighting!r} is not 'none' or 'min_snr'")
+    obs = cfg.observations
+    if obs.loss_average not in ("type", "channel"):
+        raise ConfigError(f"{where}.observations.loss_average: {obs.loss_average!r} is not 'type' or 'channel'")
+    if not obs.depth_scale_m > 0:
+        raise ConfigError(f"{where}.observations.depth_scale_m: must be > 0, got {obs.depth_scale_m}")
+    if not (obs.albedo or obs.normals or obs.depth):
+        raise ConfigError(f"{where}.observations: albedo, normals and depth are all off: nothing to diffuse")
+    return cfg
+
+
+def _missing(cls, data: dict, where: str) -> list[str]:
+    """Keys of ``cls`` (recursively) that ``data`` lacks."""
+    out = []
+    for key, kind in typing.get_type_hints(cls).items():
+        if key not in data:
+            out.append(f"{where}.{key}")
+        elif dataclasses.is_dataclass(kind) and isinstance(data[key], dict):
+            out += _missing(kind, data[key], f"{where}.{key}")
+    return out
+
+
 def config_from_dict(data: dict, where: str = "<config>") -> Config:
-    """A full Config from a nested dict (e.g. the one a checkpoint stores), checked like a TOML file."""
-    return _override(Config, Config(), data, where)
+    """The full Config a checkpoint stores, checked like a TOML file. Every field must be there:
+    a missing one means the checkpoint was written by an older version whose defaults may differ
+    (a default filled in silently would, e.g., read depth at 0.25 m per unit that was trained at 1 m)."""
+    missing = _missing(Config, data, "config")
+    if missing:
+        hint = (" (trained before the observation representation was part of the config: depth was "
+                "normalised over +-1 m and x0 losses averaged per channel; retrain with this version)"
+                if "config.observations" in missing else "")
+        raise ConfigError(f"{where}: the stored config lacks {', '.join(missing[:6])}"
+                          f"{' and more' if len(missing) > 6 else ''}{hint}")
+    return _check(_override(Config, Config(), data, where), where)
+
+
+def apply_overrides(base: Config, data: dict, where: str = "<config>") -> Config:
+    """``base`` with the fields of a nested dict (a TOML file's tables) replaced, checked."""
+    return _check(_override(Config, base, data, where), where)
 
 
 def load_config(name_or_path: str) -> Config:
@@ -177,4 +235,4 @@ def load_config(name_or_path: str) -> Config:
     preset = data.pop("preset", "tiny")
     if preset not in PRESETS:
         raise ConfigError(f"{path}: preset {preset!r} is not one of {', '.join(PRESETS)}")
-    return _override(Config, PRESETS[preset](), data, str(path))
+    return apply_overrides(PRESETS[preset](), data, str(path))

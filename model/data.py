@@ -8,7 +8,8 @@ normalisation; nothing here re-implements it). One example becomes a dict:
 key                 shape        content
 ==================  ===========  =============================================================
 ``x0``              (14, H, W)   observation set A^F A^B N^F N^B D^F D^B, ``normalise_x0`` with
-                                 z_ref below; BACKGROUND (0) where ``mask`` is 0
+                                 z_ref below and the config's depth_scale_m; BACKGROUND (0)
+                                 where ``mask`` is 0
 ``mask``            (1, H, W)    {0, 1}, the pixel-centre mask shared by all geometry maps
 ``image``           (3, H, W)    ``tone_map(rgb[..., :3])`` of the premultiplied radiance, then
                                  -1 wherever ``mask`` is 0 (as ``photo_to_condition`` masks a photo)
@@ -173,7 +174,7 @@ def _subsample(rng: np.random.Generator, arrays: dict[str, np.ndarray], names, c
     return {name: torch.from_numpy(np.ascontiguousarray(arrays[name][index], dtype=np.float32)) for name in names}
 
 
-def example_tensors(example, *, resolution: int, surface_points: int, near_points: int, seed: int = 0,
+def example_tensors(example, *, resolution: int, depth_scale_m: float, surface_points: int, near_points: int, seed: int = 0,
                     epoch: int = 0, visit: int = 0, shard="<shard>") -> dict:
     """One decoded :class:`dataprep.shards.Example` -> the model's tensors (module docstring).
 
@@ -193,7 +194,7 @@ def example_tensors(example, *, resolution: int, surface_points: int, near_point
     z_ref = normalise.reference_depth(cam_to_world)
     mask = layers["mask"][0] > 0.5
     x0 = torch.cat([layers[layer.name].float() for layer in OBSERVATION_LAYERS])
-    x0 = normalise.normalise_x0(x0, mask, z_ref, channel_axis=0)
+    x0 = normalise.normalise_x0(x0, mask, z_ref, depth_scale_m, channel_axis=0)
     image = normalise.tone_map(layers["rgb"][:3]).masked_fill_(~mask, -1.0)
     rng = np.random.default_rng([seed, epoch, visit, *_key_seed(example.key)])
     points = example.points
@@ -224,12 +225,12 @@ class ShardDataset(IterableDataset):
     See the module docstring for the splitting, ordering, seeding and error rules.
     """
 
-    def __init__(self, shards, *, resolution: int, surface_points: int = 512, near_points: int = 512,
+    def __init__(self, shards, *, resolution: int, depth_scale_m: float, surface_points: int = 512, near_points: int = 512,
                  shuffle_buffer: int = 0, seed: int = 0, epoch: int = 0, resample: bool = False,
                  skip_corrupt: bool = False, rank: int | None = None, world_size: int | None = None):
         super().__init__()
         self.shards = expand_shards(shards)
-        self.resolution = int(resolution)
+        self.resolution, self.depth_scale_m = int(resolution), float(depth_scale_m)
         self.surface_points, self.near_points = int(surface_points), int(near_points)
         self.shuffle_buffer = int(shuffle_buffer)
         self.seed, self.epoch = int(seed), int(epoch)
@@ -330,7 +331,8 @@ class ShardDataset(IterableDataset):
                 visits[key] = visit + 1
             try:
                 example = decode_members(shard, key, members, planar=True)
-                out = example_tensors(example, resolution=self.resolution, surface_points=self.surface_points,
+                out = example_tensors(example, resolution=self.resolution, depth_scale_m=self.depth_scale_m,
+                                      surface_points=self.surface_points,
                                       near_points=self.near_points, seed=self.seed, epoch=self.epoch,
                                       visit=visit, shard=shard)
             except ResolutionError:
@@ -358,9 +360,10 @@ def make_loader(shards, cfg, rank: int = 0, world_size: int = 1, epoch: int = 0,
                 skip_corrupt: bool = False, drop_last: bool = True) -> DataLoader:
     """A DataLoader over ``shards`` (any :func:`expand_shards` spec) for a :class:`model.config.Config`:
     batch_size, num_workers, shuffle_buffer and seed from ``cfg.train``, resolution from
-    ``cfg.network``, point counts from ``cfg.loss``. The dataset is ``loader.dataset`` (its
+    ``cfg.network``, the depth normalisation from ``cfg.observations``, point counts from ``cfg.loss``. The dataset is ``loader.dataset`` (its
     ``set_epoch`` before each pass)."""
-    dataset = ShardDataset(shards, resolution=cfg.network.resolution, surface_points=cfg.loss.surface_points,
+    dataset = ShardDataset(shards, resolution=cfg.network.resolution, depth_scale_m=cfg.observations.depth_scale_m,
+                           surface_points=cfg.loss.surface_points,
                            near_points=cfg.loss.near_points, shuffle_buffer=cfg.train.shuffle_buffer,
                            seed=cfg.train.seed, epoch=epoch, resample=resample, skip_corrupt=skip_corrupt,
                            rank=rank, world_size=world_size)

@@ -15,7 +15,7 @@ from torch import nn
 
 from .config import Config
 from .fields import ConditionedField, SDFField, ShadingNet
-from .normalise import ALBEDO, DEPTH_HALF_RANGE_M, DEPTHS, NORMALS
+from .normalise import ALBEDO, DEPTHS, NORMALS, SCENE_HALF_EXTENT_M, observed_channels, srgb_encode, x0_half_range
 from .tracing import implicit_points, trace_front_and_back
 from .unet import FeatureNet, GeneratorNet
 
@@ -30,6 +30,11 @@ class DiffHuman(nn.Module):
         self.h = GeneratorNet(cfg.network)
         self.f = SDFField(cfg.network)
         self.s = ShadingNet(cfg.network)
+        obs = cfg.observations
+        # Not parameters and not saved: both follow from the config the checkpoint stores.
+        self.register_buffer("observed", torch.from_numpy(observed_channels(obs)), persistent=False)
+        half = torch.from_numpy(x0_half_range(obs.depth_scale_m)) * self.observed
+        self.register_buffer("x0_half_range", half.view(1, -1, 1, 1), persistent=False)
 
     def forward(self, batch: dict, diffusion, cfg: Config, generator: torch.Generator) -> dict:
         """Every loss term for one batch (model.losses). Training calls the model through this
@@ -43,8 +48,9 @@ class DiffHuman(nn.Module):
         return self.g(x_t, image, t)
 
     def generate(self, features, t):
-        """h: x0_bar (B, 14, H, W) in [-1, 1]."""
-        return self.h(features, t)
+        """h: x0_bar (B, 14, H, W), each channel in [-x0_half_range, x0_half_range] (h's tanh scaled:
+        depth spans the scene volume); channels outside the observation set are BACKGROUND (0)."""
+        return self.h(features, t) * self.x0_half_range
 
     def field(self, features, K, z_ref) -> ConditionedField:
         """f conditioned on one batch of pixel-aligned features and cameras."""
@@ -54,18 +60,25 @@ class DiffHuman(nn.Module):
         """C = A ⊙ s(N, l, t); albedo01 and normals channels-last (B, ..., 3)."""
         return albedo01 * self.s(normals, light, t_emb)
 
+    def shade_srgb(self, albedo01, normals, light, t_emb):
+        """The shaded colour as the conditioning image encodes it: sRGB of clip(C, 0, 1), in [0, 1].
+        C is linear light (paper eq. 5); the image I is the sRGB encoding of the linear radiance
+        (model.normalise.tone_map), so the losses and metrics compare C in I's encoding."""
+        return srgb_encode(self.shade(albedo01, normals, light, t_emb).clamp(0.0, 1.0))
+
     # -- render: sphere tracing the implicit surface ----------------------------------------
     def render_pixels(self, field: ConditionedField, K, z_ref, uv):
         """Trace front and back surfaces through pixel coordinates uv (B, R, 2).
 
-        Returns x0_hat values (B, R, 14) in normalised units, hit masks (B, R) for front and back,
+        Returns x0_hat values (B, R, 14) in normalised units (all 14 channels, whatever the
+        observation set), hit masks (B, R) for front and back,
         and the differentiable front albedo and normals used for shading. Rays run in fp32 (the
         paper's f and tracing never use reduced precision).
         """
         rc = self.cfg.render
         with torch.autocast(device_type=uv.device.type, enabled=False):
-            z_near = z_ref - DEPTH_HALF_RANGE_M
-            z_far = z_ref + DEPTH_HALF_RANGE_M
+            z_near = z_ref - SCENE_HALF_EXTENT_M
+            z_far = z_ref + SCENE_HALF_EXTENT_M
             sdf = lambda p: field(p)[0]  # noqa: E731 - tracing needs only the distance
             traced = trace_front_and_back(sdf, K, uv, z_near, z_far, rc.trace_steps, rc.trace_epsilon)
             origin = torch.zeros_like(traced.directions)
@@ -82,5 +95,6 @@ class DiffHuman(nn.Module):
             for side, (points, albedo, normals) in enumerate(out):
                 values[..., ALBEDO[side]] = 2 * albedo - 1
                 values[..., NORMALS[side]] = normals
-                values[..., DEPTHS[side]] = ((points[..., 2] - z_ref[:, None]) / DEPTH_HALF_RANGE_M)[..., None]
+                depth_scale = self.cfg.observations.depth_scale_m
+                values[..., DEPTHS[side]] = ((points[..., 2] - z_ref[:, None]) / depth_scale)[..., None]
         return values, hit_front, hit_back, out[0][1], out[0][2]

@@ -9,11 +9,13 @@ back albedo).
 
 Ground truth comes from the test shards themselves: the rendered observation set (image
 metrics) and the example's 3D point samples (3D metrics): surface points and normals for
-Chamfer and normal consistency, and the labelled near-surface/uniform points for a volumetric
-IoU (inside = generalised winding number of the predicted mesh > 0.5, so open meshes work; the
-points are concentrated near the surface, which makes this IoU stricter than a uniform-volume
-one). Meshes are aligned to the ground truth by rigid ICP without scale first. docs/model.md
-states every definition (model/metrics.py pins each one).
+Chamfer and normal consistency, and labelled points for two volumetric IoUs (inside =
+generalised winding number of the predicted mesh > 0.5, so open meshes work): ``iou`` over the
+points drawn uniformly in the scan's padded bounding box (the usual volumetric IoU; which points
+those are comes from the dataset's manifest beside the shard), ``iou_near`` over all labelled
+points, most of them within centimetres of the surface, which makes it stricter. Meshes are
+aligned to the ground truth by rigid ICP without scale first. docs/model.md states every
+definition (model/metrics.py pins each one).
 """
 from __future__ import annotations
 
@@ -23,18 +25,20 @@ from pathlib import Path
 import igl
 import numpy as np
 
+from dataprep.manifest import MANIFEST
 from dataprep.shards import read_shard
 
 from . import metrics
 from .data import expand_shards
-from .normalise import ALBEDO, NORMALS
+from .normalise import ALBEDO, NORMALS, srgb_encode
+from .config import DEFAULT_MESH_RESOLUTION
 from .sample import conditioning_from_example, sample, shaded_images, write_outputs
 
 IMAGE_METRICS = {  # name -> higher is better
     "albedo_front_psnr": True, "albedo_front_ssim": True, "albedo_back_psnr": True, "albedo_back_ssim": True,
     "normal_front_angle": False, "normal_back_angle": False, "shaded_front_psnr": True, "shaded_front_ssim": True,
 }
-MESH_METRICS = {"chamfer_e3": False, "normal_consistency": True, "iou": True}
+MESH_METRICS = {"chamfer_e3": False, "normal_consistency": True, "iou": True, "iou_near": True}
 X0BAR = "x0bar_"   # prefix of the image metrics of the generator's output (not a 3D sample)
 X0BAR_METRICS = {X0BAR + name: higher for name, higher in IMAGE_METRICS.items()}
 
@@ -51,12 +55,32 @@ def _image_metrics(x0_pred, cond, shaded) -> dict:
     for side, s in (("front", NORMALS[0]), ("back", NORMALS[1])):
         out[f"normal_{side}_angle"] = metrics.angular_error_deg(pred[..., s], true[..., s], mask)
     image01 = (cond.image[0].permute(1, 2, 0).numpy() + 1) / 2
+    shaded = srgb_encode(np.clip(shaded, 0.0, 1.0))   # linear C in the image's encoding (model.normalise.tone_map)
+    # The image is 0 outside the mask; so is the prediction (SSIM's windows see across the silhouette,
+    # and C there is shading of the background's x0 = 0: measured, it drove SSIM below 0 at 32 px).
+    shaded = np.where(mask[..., None], shaded, image01)
     out["shaded_front_psnr"] = metrics.psnr(shaded, image01, mask, data_range=1.0)
     out["shaded_front_ssim"] = metrics.ssim(shaded, image01, data_range=1.0, mask=mask)
     return out
 
 
-def _mesh_metrics(mesh, points, seed: int) -> dict:
+def uniform_kind(shard: Path) -> int | None:
+    """The near_kind value of the points drawn uniformly in the scan's padded box (dataprep.points:
+    len(sigmas_m)), from the manifest of the dataset the shard belongs to; None when there is no
+    manifest or the job drew no uniform points."""
+    try:
+        points = json.loads((Path(shard).parent / MANIFEST).read_text())["job"]["points"]
+        return len(points["sigmas_m"]) if int(points["uniform"]) > 0 else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _iou(predicted_inside: np.ndarray, inside: np.ndarray) -> float | None:
+    union = np.logical_or(predicted_inside, inside).sum()
+    return float(np.logical_and(predicted_inside, inside).sum() / union) if union else None
+
+
+def _mesh_metrics(mesh, points, seed: int, uniform: int | None) -> dict:
     if mesh is None:
         return {name: None for name in MESH_METRICS}
     surface, normals = points["surface_xyz"].astype(np.float64), points["surface_normal"].astype(np.float64)
@@ -67,21 +91,24 @@ def _mesh_metrics(mesh, points, seed: int) -> dict:
     near, inside = points["near_xyz"].astype(np.float64), points["near_inside"] > 0
     vertices = metrics.apply_rigid(np.asarray(mesh.vertices, np.float64), rotation, translation)
     predicted_inside = igl.fast_winding_number(vertices, np.asarray(mesh.faces, np.int64), near) > 0.5
-    union = np.logical_or(predicted_inside, inside).sum()
+    in_box = points["near_kind"] == uniform if uniform is not None else np.zeros(len(near), bool)
     return {"chamfer_e3": metrics.chamfer_e3(aligned, surface),
             "normal_consistency": metrics.normal_consistency(aligned, aligned_normals, surface, normals),
-            "iou": float(np.logical_and(predicted_inside, inside).sum() / union) if union else None}
+            "iou": _iou(predicted_inside[in_box], inside[in_box]) if in_box.any() else None,
+            "iou_near": _iou(predicted_inside, inside)}
 
 
 def evaluate(model, cfg, shards, *, num_samples: int, steps: int, max_examples: int | None = None,
-             render_every: int = 0, mesh_resolution: int = 128, seed: int = 0, out: Path | None = None) -> dict:
+             render_every: int = 0, mesh_resolution: int = DEFAULT_MESH_RESOLUTION, seed: int = 0,
+             out: Path | None = None) -> dict:
     per_example = {}
     lpips_reason = metrics.lpips_or_none(np.zeros((16, 16, 3)), np.zeros((16, 16, 3)))[1]
     for path in expand_shards(shards):
+        uniform = uniform_kind(path)
         for example in read_shard(path):
             if max_examples is not None and len(per_example) >= max_examples:
                 break
-            cond = conditioning_from_example(example, cfg.network.resolution, f"{path}:")
+            cond = conditioning_from_example(example, cfg, f"{path}:")
             result = sample(model, cfg, cond, num_samples=num_samples, steps=steps, render_every=render_every,
                             seed=seed, mesh_resolution=mesh_resolution, render_surface=True)
             surface, generated = result["x0_surface"], result["x0"]
@@ -90,7 +117,7 @@ def evaluate(model, cfg, shards, *, num_samples: int, steps: int, max_examples: 
             for i in range(num_samples):
                 row = _image_metrics(surface[i], cond, shaded_surface[i])
                 row.update({X0BAR + k: v for k, v in _image_metrics(generated[i], cond, shaded_generated[i]).items()})
-                row.update(_mesh_metrics(result["meshes"][i], example.points, seed + i))
+                row.update(_mesh_metrics(result["meshes"][i], example.points, seed + i, uniform))
                 samples.append(row)
             per_example[example.key] = {"samples": samples, "seconds_per_sample": result["seconds"]["per_sample"]}
             if out is not None:
@@ -120,6 +147,7 @@ def markdown_table(report: dict) -> str:
     """A table laid out like the paper's Tables 1-2: 3D, albedo F/B, normals F/B, shaded F."""
     s = report["summary"]
     columns = [("Ch. ×10⁻³ ↓", "chamfer_e3"), ("NC ↑", "normal_consistency"), ("IoU ↑", "iou"),
+               ("IoU near ↑", "iou_near"),
                ("Alb. F PSNR ↑", "albedo_front_psnr"), ("Alb. F SSIM ↑", "albedo_front_ssim"),
                ("Alb. B PSNR ↑", "albedo_back_psnr"), ("Alb. B SSIM ↑", "albedo_back_ssim"),
                ("Nor. F Ang. ↓", "normal_front_angle"), ("Nor. B Ang. ↓", "normal_back_angle"),
@@ -135,7 +163,8 @@ def markdown_table(report: dict) -> str:
     generator = f"| x0_bar (generator output, best of N; not a 3D sample) | | " + " | ".join(
         fmt(x0bar(k)["best_of_n"]) if x0bar(k) else "—" for _, k in columns) + " |"
     note = (f"\nRows 1-2 score the 3D sample: its surface rendered (observation set, shaded front) and its mesh; "
-            f"row 3 the generator's last prediction x0_bar.\n"
+            f"row 3 the generator's last prediction x0_bar. IoU: points uniform in the scan's padded box; "
+            f"IoU near: all labelled points (mostly within centimetres of the surface).\n"
             f"LPIPS: {report['lpips']}. {len(report['examples'])} examples, {report['steps']} DDIM steps.")
     return "\n".join([header, rule, best, mean, generator]) + "\n" + note + "\n"
 

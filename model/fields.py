@@ -6,10 +6,11 @@
     shading = s(normals, light, t_emb)                # C = A^F * shading (Sec. 3.2)
 
 Units. Points enter in the camera frame in metres (OpenCV axes, docs/format.md "Camera"). f sees them
-normalised as in model.normalise: p_n = (p - [0, 0, z_ref]) / DEPTH_HALF_RANGE_M, so the origin of f's space
-is the scan centre and depth in [-1, 1] covers the volume the observation set x0 covers. d is in those
-normalised units: a ray may step d * DEPTH_HALF_RANGE_M metres, and a true SDF has |dd/dp| = 1 /
-DEPTH_HALF_RANGE_M with p in metres.
+normalised as in model.normalise: p_n = (p - [0, 0, z_ref]) / SCENE_HALF_EXTENT_M, so the origin of f's space
+is the scan centre and [-1, 1]^3 is the scene volume rays are traced through (independent of how x0
+normalises depth, model.normalise). d is in those
+normalised units: a ray may step d * SCENE_HALF_EXTENT_M metres, and a true SDF has |dd/dp| = 1 /
+SCENE_HALF_EXTENT_M with p in metres.
 """
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from model.config import NetworkConfig
-from model.normalise import DEPTH_HALF_RANGE_M
+from model.normalise import SCENE_HALF_EXTENT_M
 
 
 def count_parameters(module: nn.Module) -> int:
@@ -198,7 +199,7 @@ class ConditionedField:
         """(B, N, 3) metres -> (B, N, 3) normalised units around the scan centre."""
         centre = torch.zeros_like(points_cam[:, :1, :])
         centre[..., 2] = self.z_ref.to(points_cam.dtype)[:, None]
-        return (points_cam - centre) / DEPTH_HALF_RANGE_M
+        return (points_cam - centre) / SCENE_HALF_EXTENT_M
 
     def __call__(self, points_cam: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """points_cam: (B, N, 3) metres -> d (B, N) normalised units, albedo (B, N, 3) in [0, 1]."""

@@ -53,7 +53,7 @@ from scipy import ndimage
 from skimage import measure
 
 from dataprep.colour import linear_to_srgb
-from model.normalise import DEPTH_HALF_RANGE_M
+from model.normalise import SCENE_HALF_EXTENT_M
 
 SdfFn = Callable[[torch.Tensor], torch.Tensor]
 ColourFn = Callable[[torch.Tensor], torch.Tensor]
@@ -84,7 +84,7 @@ class MeshResult:
         return self.evaluations / max(self.dense_evaluations, 1)
 
 
-def person_bounds(z_ref, half: float = DEPTH_HALF_RANGE_M) -> tuple[np.ndarray, np.ndarray]:
+def person_bounds(z_ref, half: float = SCENE_HALF_EXTENT_M) -> tuple[np.ndarray, np.ndarray]:
     """The camera-frame box that the depth normalisation covers: within +-half of (0, 0, z_ref) per axis."""
     z = np.asarray(z_ref.detach().cpu() if isinstance(z_ref, torch.Tensor) else z_ref, np.float64).reshape(-1)
     if z.size != 1:
@@ -111,7 +111,7 @@ def _one_example(conditioned_field, example_index: int):
 def field_sdf(conditioned_field, example_index: int = 0) -> SdfFn:
     """ConditionedField -> sdf (N, 3) camera-frame metres -> (N,) signed distance in metres for one example.
 
-    f's d is in normalised units (model.fields); it is scaled by DEPTH_HALF_RANGE_M so that the
+    f's d is in normalised units (model.fields); it is scaled by SCENE_HALF_EXTENT_M so that the
     coarse-to-fine band (a length in the points' frame) compares like with like.
     """
     single = _one_example(conditioned_field, example_index)
@@ -119,7 +119,7 @@ def field_sdf(conditioned_field, example_index: int = 0) -> SdfFn:
 
     def sdf(points: torch.Tensor) -> torch.Tensor:
         d, _ = single(points.to(device=device, dtype=torch.float32)[None])
-        return d[0] * DEPTH_HALF_RANGE_M
+        return d[0] * SCENE_HALF_EXTENT_M
 
     return sdf
 
@@ -367,7 +367,7 @@ def _rgba8(values: np.ndarray) -> np.ndarray:
 
 
 def extract_field_mesh(conditioned_field, example_index: int = 0, resolution: int = 256, *,
-                       colours: bool = True, half: float = DEPTH_HALF_RANGE_M, **kwargs) -> MeshResult:
+                       colours: bool = True, half: float = SCENE_HALF_EXTENT_M, **kwargs) -> MeshResult:
     """Mesh of one example of a ConditionedField over person_bounds(z_ref), with its albedo as vertex colours."""
     z_ref = conditioned_field.z_ref
     z = z_ref[example_index if z_ref.numel() > 1 else 0]

@@ -21,12 +21,13 @@ from dataprep.exr import write_example
 from dataprep.preview import write_contact_sheet
 from dataprep.shards import read_shard
 
-from .config import Config
+from .config import DEFAULT_MESH_RESOLUTION, Config
 from .data import expand_shards
 from .diffhuman import DiffHuman
 from .diffusion import Diffusion
 from .meshing import export_mesh, extract_mesh, person_bounds
-from .normalise import ALBEDO, DEPTHS, NORMALS, denormalise_x0, normalise_x0, reference_depth, tone_map
+from .normalise import (ALBEDO, DEPTHS, NORMALS, denormalise_x0, normalise_x0, reference_depth, tone_map,
+                        srgb_encode, x0_half_range)
 from .samplers import ddim_sample, guided, initial_noise
 from .train import load_checkpoint
 
@@ -44,13 +45,15 @@ class Conditioning:
 
 
 def load_model(checkpoint: Path, device="cpu", use_ema: bool = True) -> tuple[DiffHuman, Config]:
-    from .config import config_from_dict
+    from .config import ConfigError, config_from_dict
     path = Path(checkpoint)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint")
     try:
         state = load_checkpoint(path)
         cfg = config_from_dict(json.loads(state["config"]), str(path))
+    except ConfigError:
+        raise                # a checkpoint of an older version: its message says what differs
     except Exception as error:  # noqa: BLE001 - torch.load raises pickle, EOF and runtime errors alike
         reason = str(error).strip().splitlines()[0][:160] if str(error).strip() else type(error).__name__
         raise ValueError(f"{path}: not a model checkpoint of this toolkit ({reason})") from error
@@ -59,29 +62,30 @@ def load_model(checkpoint: Path, device="cpu", use_ema: bool = True) -> tuple[Di
     return model.to(device).eval(), cfg
 
 
-def conditioning_from_example(example, resolution: int, where: str = "") -> Conditioning:
+def conditioning_from_example(example, cfg: Config, where: str = "") -> Conditioning:
     """A decoded shard example (dataprep.shards.Example) with its true camera and x0."""
     from dataprep.schema import observation_set
     layers, camera = example.layers, example.meta["camera"]
+    resolution = cfg.network.resolution
     if layers["mask"].shape[0] != resolution:
         raise ValueError(f"{where}{example.key}: {layers['mask'].shape[0]}px, the checkpoint's resolution is {resolution}")
     mask = layers["mask"][..., 0] > 0
     z_ref = reference_depth(np.array(camera["cam_to_world"]))
     image = tone_map(layers["rgb"][..., :3])
     image[~mask] = -1.0
-    x0 = normalise_x0(observation_set(layers), mask, z_ref)
+    x0 = normalise_x0(observation_set(layers), mask, z_ref, cfg.observations.depth_scale_m)
     return Conditioning(example.key, torch.from_numpy(image).permute(2, 0, 1)[None],
                         torch.from_numpy(mask.astype(np.float32))[None, None],
                         torch.tensor(camera["K"], dtype=torch.float32)[None], torch.tensor([z_ref], dtype=torch.float32),
                         torch.from_numpy(x0).permute(2, 0, 1)[None])
 
 
-def from_shard_example(shards, key: str, resolution: int) -> Conditioning:
+def from_shard_example(shards, key: str, cfg: Config) -> Conditioning:
     """An example of a rendered dataset, with its true camera (and x0 for evaluation)."""
     for path in expand_shards(shards):
         for example in read_shard(path):
             if example.key == key:
-                return conditioning_from_example(example, resolution, f"{path}:")
+                return conditioning_from_example(example, cfg, f"{path}:")
     raise ValueError(f"{shards}: no example with key {key!r}")
 
 
@@ -112,7 +116,9 @@ def make_denoiser(model: DiffHuman, cond: Conditioning, samples: int, guidance: 
 
 
 def render_image(model: DiffHuman, features, K, z_ref, mask, chunk: int = 2048) -> torch.Tensor:
-    """render: sphere-trace every foreground pixel of every sample -> x0_hat (B, 14, H, W)."""
+    """render: sphere-trace every foreground pixel of every sample -> x0_hat (B, 14, H, W), all 14
+    channels (a 3D surface has every observation, whatever the observation set diffused), clipped
+    to the data's range."""
     b, _, h, w = mask.shape
     field = model.field(features, K, z_ref)
     out = torch.zeros(b, 14, h, w)
@@ -125,12 +131,14 @@ def render_image(model: DiffHuman, features, K, z_ref, mask, chunk: int = 2048) 
         values = values.detach()
         values[~hit_front] = 0.0
         out.view(b, 14, -1)[:, :, start:start + chunk] = values.permute(0, 2, 1)
+    bound = torch.from_numpy(x0_half_range(model.cfg.observations.depth_scale_m)).view(1, -1, 1, 1)
+    out = torch.minimum(torch.maximum(out, -bound), bound)
     return torch.where(mask > 0, out, torch.zeros_like(out))
 
 
 def sample(model: DiffHuman, cfg: Config, cond: Conditioning, *, num_samples: int, steps: int = 100,
            eta: float = 0.0, render_every: int = 0, guidance: float = 1.0, seed: int = 0,
-           mesh_resolution: int = 128, render_surface: bool = False) -> dict:
+           mesh_resolution: int = DEFAULT_MESH_RESOLUTION, render_surface: bool = False) -> dict:
     """Draw ``num_samples`` observation sets and surfaces; sample i depends only on seed + i.
 
     ``render_surface``: also return "x0_surface", the observation set of the reconstructed
@@ -144,8 +152,10 @@ def sample(model: DiffHuman, cfg: Config, cond: Conditioning, *, num_samples: in
     x_T, generators = initial_noise((14, *cond.mask.shape[2:]), seeds)
     trace, timings = {}, []
     start = time.perf_counter()
-    x0 = ddim_sample(make_denoiser(model, cond, num_samples, guidance, trace), x_T,
-                     cond.mask.expand(num_samples, -1, -1, -1), diffusion, steps, eta, generators, render_every,
+    # Channels outside the observation set (an ablation) are held at BACKGROUND like the background.
+    observed = cond.mask.expand(num_samples, -1, -1, -1) * model.observed.view(1, -1, 1, 1)
+    x0 = ddim_sample(make_denoiser(model, cond, num_samples, guidance, trace), x_T, observed, diffusion, steps, eta,
+                     generators, render_every, half_range=model.x0_half_range,
                      callback=lambda info: timings.append({"t": info["t"], "render": info["render"],
                                                            "seconds": round(info["seconds"], 4)}))
     loop_seconds = time.perf_counter() - start
@@ -159,7 +169,7 @@ def sample(model: DiffHuman, cfg: Config, cond: Conditioning, *, num_samples: in
     if render_surface:
         x0_surface = x0 if any(step["render"] for step in timings[-1:]) else render_image(
             model, features, cond.K.expand(num_samples, -1, -1), cond.z_ref.expand(num_samples),
-            cond.mask.expand(num_samples, -1, -1, -1)).clamp(-1.0, 1.0)
+            cond.mask.expand(num_samples, -1, -1, -1))
     lo, hi = person_bounds(float(cond.z_ref))
     for i in range(num_samples):
         field = model.field(features[i:i + 1], cond.K, cond.z_ref)
@@ -174,10 +184,10 @@ def sample(model: DiffHuman, cfg: Config, cond: Conditioning, *, num_samples: in
                         "per_sample": (loop_seconds + mesh_seconds) / num_samples}}
 
 
-def _layers(x0_sample: torch.Tensor, cond: Conditioning, shaded: np.ndarray) -> dict:
+def _layers(x0_sample: torch.Tensor, cond: Conditioning, shaded: np.ndarray, depth_scale_m: float) -> dict:
     """One sample's x0 (14, H, W) -> schema layers in stored units (for EXR and previews)."""
     mask = cond.mask[0, 0].numpy() > 0
-    values = denormalise_x0(x0_sample.permute(1, 2, 0).numpy(), float(cond.z_ref))
+    values = denormalise_x0(x0_sample.permute(1, 2, 0).numpy(), float(cond.z_ref), depth_scale_m)
     values[~mask] = 0.0
     names = ("albedo_front", "albedo_back", "normal_front", "normal_back", "depth_front", "depth_back")
     slices = (ALBEDO[0], ALBEDO[1], NORMALS[0], NORMALS[1], DEPTHS[0], DEPTHS[1])
@@ -217,11 +227,11 @@ def write_outputs(model: DiffHuman, cond: Conditioning, result: dict, out: Path)
     shaded_all = shaded_images(model, cond, x0)
     for i in range(x0.shape[0]):
         shaded = shaded_all[i]
-        layers = _layers(x0[i], cond, shaded)
+        layers = _layers(x0[i], cond, shaded, model.cfg.observations.depth_scale_m)
         stem = out / f"sample_{i:02d}"
         write_example(stem.with_suffix(".exr"), layers)
         write_contact_sheet(stem.with_suffix(".png"), layers)
-        Image.fromarray((np.clip(shaded, 0, 1) ** (1 / 2.2) * 255 * mask[..., None]).astype(np.uint8)).save(
+        Image.fromarray((srgb_encode(np.clip(shaded, 0, 1)) * 255 * mask[..., None]).round().astype(np.uint8)).save(
             f"{stem}_shaded.png")
         files += [stem.with_suffix(".exr").name, stem.with_suffix(".png").name, f"{stem.name}_shaded.png"]
         if result["meshes"][i] is not None:

@@ -9,7 +9,8 @@ Every sampler has the same signature (k-diffusion style):
 
 ``denoise(x_t, t, render) -> x0_pred`` is the model (``render`` says which branch); ``callback``
 gets a dict per step (index, t, render, x0_pred, seconds). Per the paper, x0 predictions are
-clipped to [-1, 1] and epsilon is re-derived from the CLIPPED x0 (diffusers' default mixes the
+clipped to the data's range ([-1, 1], or per channel ``half_range``: model.normalise.x0_half_range)
+and epsilon is re-derived from the CLIPPED x0 (diffusers' default mixes the
 clipped x0 with the unclipped epsilon, which is not what DDIM's derivation assumes).
 """
 from __future__ import annotations
@@ -47,8 +48,11 @@ def render_plan(steps: int, render_every: int) -> list[bool]:
 
 def ddim_sample(denoise: Denoise, x_T: torch.Tensor, mask: torch.Tensor, diffusion: Diffusion, steps: int,
                 eta: float = 0.0, generator: list[torch.Generator] | None = None, render_every: int = FINAL_ONLY,
-                callback: Callable[[dict], None] | None = None) -> torch.Tensor:
+                callback: Callable[[dict], None] | None = None, half_range: torch.Tensor | float = 1.0) -> torch.Tensor:
     """Run DDIM from x_T (B, C, H, W) to x0; background (mask 0) stays BACKGROUND throughout.
+    ``mask`` (B, 1 or C, H, W): per channel, e.g. the foreground times the observed channels.
+    ``half_range``: x0 predictions are clipped to [-half_range, half_range] (a float or a tensor
+    broadcasting to x_T, e.g. (1, C, 1, 1)).
 
     ``generator``: one torch.Generator per sample (its own noise, whatever the batch), used for
     the eta > 0 noise. Returns the last x0 prediction (= x0 at t = 1 -> 0).
@@ -59,10 +63,12 @@ def ddim_sample(denoise: Denoise, x_T: torch.Tensor, mask: torch.Tensor, diffusi
     background = torch.full_like(x_T, BACKGROUND)
     x = torch.where(fg, x_T, background)
     x0 = x
+    bound = torch.as_tensor(half_range, dtype=x_T.dtype, device=x_T.device)
     for index, (t, use_render) in enumerate(zip(timesteps, plan)):
         start = time.perf_counter()
         t_batch = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
-        x0 = denoise(x, t_batch, use_render).clamp(-1.0, 1.0)
+        x0 = denoise(x, t_batch, use_render)
+        x0 = torch.minimum(torch.maximum(x0, -bound), bound)
         abar = float(diffusion.alphas_cumprod[t - 1])
         abar_prev = float(diffusion.alphas_cumprod[timesteps[index + 1] - 1]) if index + 1 < len(timesteps) else 1.0
         eps = (x - abar ** 0.5 * x0) / (1.0 - abar) ** 0.5          # from the clipped x0

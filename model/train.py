@@ -19,7 +19,7 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
 from . import dist as distributed
-from .config import Config
+from .config import Config, config_from_dict
 from .data import expand_shards, make_loader
 from .diffhuman import DiffHuman
 from .diffusion import Diffusion
@@ -82,6 +82,7 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
         np.random.set_state(("MT19937", state["rng_numpy_keys"].numpy().astype(np.uint32),
                              int(state["rng_numpy_pos"]), 0, 0.0))
         saved = json.loads(state["config"])
+        config_from_dict(saved, str(checkpoint))   # an older checkpoint is refused with the reason
         if saved != json.loads(json.dumps(cfg.to_dict())):
             raise ValueError(f"{checkpoint}: was trained with another config; resume with the same one")
         model.load_state_dict(state["model"])

@@ -1,4 +1,5 @@
-"""Shared helpers for tests: analytic test objects as Scans, and the shared assets folder."""
+"""Shared helpers for tests: analytic test objects as Scans, the shared assets folder, and shards
+of the synthetic person rendered by a small job."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -10,6 +11,17 @@ import trimesh
 from dataprep.scan import Scan
 
 ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"
+
+
+def synth_person_shards(root: Path, job: dict) -> Path:
+    """Render the synthetic person (dataprep.synth) with a job spec dict into root/shards."""
+    from dataprep.execute import run_job
+    from dataprep.jobs import parse_job
+    from dataprep.synth import write_synth_inputs
+
+    scans, hdris = write_synth_inputs(root / "inputs")
+    assert run_job(parse_job(job), scans, hdris, root / "shards", workers=0, progress=False).ok
+    return root / "shards"
 
 
 @pytest.fixture

@@ -42,3 +42,50 @@ def test_bad_configs_name_the_key(tmp_path, text, match):
 def test_missing_config_file_mentions_the_presets(tmp_path):
     with pytest.raises(ConfigError, match="presets are tiny, paper"):
         load_config(str(tmp_path / "nope.toml"))
+
+
+def test_observation_keys_are_checked(tmp_path):
+    path = tmp_path / "obs.toml"
+    for text, match in (("[observations]\nloss_average = \"pixel\"\n", "loss_average: 'pixel'"),
+                        ("[observations]\ndepth_scale_m = 0\n", "depth_scale_m: must be > 0"),
+                        ("[observations]\nalbedo = false\nnormals = false\ndepth = false\n", "nothing to diffuse")):
+        path.write_text(text)
+        with pytest.raises(ConfigError, match=match):
+            load_config(str(path))
+
+
+def test_a_first_wave_checkpoint_config_is_refused_with_the_reason(tmp_path):
+    """A checkpoint stores its whole config; one written before `observations` existed was trained
+    with depth over +-1 m, and filling in today's default (0.25 m) would misread every depth."""
+    import dataclasses
+    import json
+
+    import torch
+
+    from model.config import config_from_dict
+    from model.diffhuman import DiffHuman
+    from model.sample import load_model
+
+    stored = tiny().to_dict()
+    assert config_from_dict(json.loads(json.dumps(stored))) == tiny()          # today's round-trips
+    old = {k: v for k, v in stored.items() if k != "observations"}
+    with pytest.raises(ConfigError, match=r"lacks config.observations.*depth was normalised over \+-1 m"):
+        config_from_dict(old, "old.pt")
+    old_loss = json.loads(json.dumps(stored))
+    del old_loss["loss"]["mask"]
+    with pytest.raises(ConfigError, match=r"lacks config.loss.mask"):
+        config_from_dict(old_loss, "old.pt")
+    # Through model sample / eval's loader, with a real checkpoint file.
+    model = DiffHuman(dataclasses.replace(tiny()))
+    path = tmp_path / "checkpoint.pt"
+    torch.save({"model": model.state_dict(), "ema": model.state_dict(), "config": json.dumps(old)}, path)
+    with pytest.raises(ConfigError, match=rf"{path}: the stored config lacks config.observations"):
+        load_model(path)
+    # And `model train --resume` on that run folder (before any data is read).
+    from model.train import CHECKPOINT, train
+    state = {"model": model.state_dict(), "ema": {}, "optimizer": {}, "step": torch.tensor(5),
+             "config": json.dumps(old), "rng_torch": torch.get_rng_state(),
+             "rng_numpy_keys": torch.zeros(624, dtype=torch.int64), "rng_numpy_pos": torch.tensor(0)}
+    torch.save(state, tmp_path / CHECKPOINT)
+    with pytest.raises(ConfigError, match="lacks config.observations"):
+        train(tiny(), tmp_path / "no_shards_needed", tmp_path, resume=True, progress=False)

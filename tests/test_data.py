@@ -24,6 +24,7 @@ from model.data import (CorruptExampleError, ResolutionError, ShardDataset, brac
 JOB = {"image": {"resolution": 32}, "camera": {"views_per_scan": 4, "yaw_jitter_deg": 0, "pitch_jitter_deg": 0},
        "render": {"spp": 4}, "points": {"surface": 256, "near_per_sigma": 128, "uniform": 64},
        "output": {"examples_per_shard": 2}}
+DEPTH_SCALE = 0.25                         # observations.depth_scale_m (not 1, so a wrong scale shows)
 RES, SURFACE, NEAR = 32, 100, 300          # near: 320 stored (2 sigmas x 128 + 64), so without replacement
 STORED_NEAR = 2 * 128 + 64
 
@@ -41,7 +42,7 @@ def dataset(tmp_path_factory) -> Path:
 
 
 def make(shards, **kw):
-    args = dict(resolution=RES, surface_points=SURFACE, near_points=NEAR, shuffle_buffer=0, seed=3)
+    args = dict(resolution=RES, depth_scale_m=DEPTH_SCALE, surface_points=SURFACE, near_points=NEAR, shuffle_buffer=0, seed=3)
     return ShardDataset(shards, **{**args, **kw})
 
 
@@ -82,8 +83,9 @@ def test_example_tensors_ranges_and_shapes(dataset):
         for name in ("surface_xyz", "surface_normal", "surface_albedo"):
             assert ex[name].shape == (SURFACE, 3) and ex[name].dtype == torch.float32
         assert ex["near_xyz"].shape == ex["near_albedo"].shape == (NEAR, 3) and ex["near_inside"].shape == (NEAR,)
-        for name in ("x0", "image"):
-            assert ex[name].min() >= -1 and ex[name].max() <= 1, name
+        assert ex["image"].min() >= -1 and ex["image"].max() <= 1
+        half = torch.from_numpy(normalise.x0_half_range(DEPTH_SCALE)).view(14, 1, 1)
+        assert (ex["x0"].abs() <= half).all()
         assert set(ex["mask"].unique().tolist()) == {0.0, 1.0}
         assert set(ex["near_inside"].unique().tolist()) <= {0.0, 1.0}
         for name in ("surface_albedo", "near_albedo"):
@@ -99,7 +101,7 @@ def test_normalisation_inverts_and_background(dataset):
         fg = layers["mask"][..., 0] > 0
         assert fg.any() and (~fg).any()
         assert torch.equal(ex["mask"][0].bool(), torch.from_numpy(fg))
-        back = normalise.denormalise_x0(ex["x0"].permute(1, 2, 0), ex["z_ref"]).numpy()
+        back = normalise.denormalise_x0(ex["x0"].permute(1, 2, 0), ex["z_ref"], DEPTH_SCALE).numpy()
         np.testing.assert_allclose(back[fg], observation_set(layers)[fg], atol=1e-3, rtol=1e-3)
         assert (ex["x0"].permute(1, 2, 0)[torch.from_numpy(~fg)] == normalise.BACKGROUND).all()
         image = ex["image"].permute(1, 2, 0).numpy()

@@ -17,15 +17,22 @@ from model.evaluate import _mesh_metrics
 R_TRUE, CENTRE = 0.3, np.array([0.05, -0.02, 2.5])    # the ground-truth person: a sphere in the camera frame
 
 
+UNIFORM_KIND = 1    # near_kind of the uniform points: one Gaussian batch (kind 0) before them, as dataprep.points
+
+
 def truth_points(count: int = 20_000, seed: int = 0) -> dict:
     """What a shard stores, drawn here in closed form: surface points and normals on the true sphere,
-    and labelled points uniform in a box around it (inside = |p - c| < r)."""
+    and labelled points (inside = |p - c| < r): a batch of surface points offset by a 2 cm Gaussian
+    (kind 0), then points uniform in a box around it (kind UNIFORM_KIND)."""
     rng = np.random.default_rng(seed)
     directions = rng.normal(size=(count, 3))
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    near = CENTRE + rng.uniform(-0.45, 0.45, size=(4 * count, 3))
+    gaussian = CENTRE + R_TRUE * directions + rng.normal(scale=0.02, size=(count, 3))
+    uniform = CENTRE + rng.uniform(-0.45, 0.45, size=(4 * count, 3))
+    near = np.concatenate([gaussian, uniform])
     return {"surface_xyz": CENTRE + R_TRUE * directions, "surface_normal": directions, "near_xyz": near,
-            "near_inside": (np.linalg.norm(near - CENTRE, axis=1) < R_TRUE).astype(np.uint8)}
+            "near_inside": (np.linalg.norm(near - CENTRE, axis=1) < R_TRUE).astype(np.uint8),
+            "near_kind": np.repeat(np.array([0, UNIFORM_KIND], np.uint8), [count, 4 * count])}
 
 
 def predicted_sphere(radius: float, offset=(0.0, 0.0, 0.0)) -> trimesh.Trimesh:
@@ -40,15 +47,16 @@ def test_a_shifted_copy_of_the_truth_scores_as_the_truth_after_alignment():
     0.740 in closed form (two spheres of radius r at distance d: 1 - 3d/(4r) + d^3/(16 r^3) over
     1 + 3d/(4r) - d^3/(16 r^3)), which the wiring must beat."""
     points, shift = truth_points(), 0.06
-    scores = _mesh_metrics(predicted_sphere(R_TRUE, (shift, 0, 0)), points, seed=0)
+    scores = _mesh_metrics(predicted_sphere(R_TRUE, (shift, 0, 0)), points, seed=0, uniform=UNIFORM_KIND)
     # Chamfer of two independent 20k-point samples of one sphere is ~0.02 (x 10^-3 m^2): the sampling floor.
     assert scores["iou"] > 0.98 and scores["chamfer_e3"] < 0.05 and scores["normal_consistency"] > 0.999, scores
     k = shift / R_TRUE
     overlap = 1 - 3 * k / 4 + k ** 3 / 16          # intersection / one sphere's volume
     unaligned_iou = overlap / (2 - overlap)
     assert unaligned_iou == pytest.approx(0.740, abs=0.001)
-    inside_shifted = np.linalg.norm(points["near_xyz"] - CENTRE - (shift, 0, 0), axis=1) < R_TRUE
-    inside = points["near_inside"] > 0
+    uniform = points["near_kind"] == UNIFORM_KIND
+    inside_shifted = np.linalg.norm(points["near_xyz"][uniform] - CENTRE - (shift, 0, 0), axis=1) < R_TRUE
+    inside = points["near_inside"][uniform] > 0
     assert np.logical_and(inside, inside_shifted).sum() / np.logical_or(inside, inside_shifted).sum() == \
         pytest.approx(unaligned_iou, abs=0.02)      # the same estimator, unaligned: what a mis-wired IoU would give
 
@@ -56,15 +64,25 @@ def test_a_shifted_copy_of_the_truth_scores_as_the_truth_after_alignment():
 def test_a_smaller_concentric_sphere_scores_its_closed_form_iou_and_chamfer():
     """A prediction of radius 0.25 inside a truth of 0.3: ICP leaves it concentric (symmetry), the
     IoU over points uniform in a box is the volume ratio (0.25 / 0.3)^3 = 0.579, and every
-    nearest-neighbour distance is 5 cm, so Chamfer = 0.05^2 m^2 = 2.5 (x 10^-3)."""
-    scores = _mesh_metrics(predicted_sphere(0.25), truth_points(), seed=0)
+    nearest-neighbour distance is 5 cm, so Chamfer = 0.05^2 m^2 = 2.5 (x 10^-3). The near-point IoU
+    uses every labelled point, most of them within 2 cm of the true surface where the 5 cm error
+    lies: its value is counted here from the closed-form inside test of both spheres."""
+    points = truth_points()
+    scores = _mesh_metrics(predicted_sphere(0.25), points, seed=0, uniform=UNIFORM_KIND)
     assert scores["iou"] == pytest.approx((0.25 / R_TRUE) ** 3, abs=0.01)
+    radius = np.linalg.norm(points["near_xyz"] - CENTRE, axis=1)
+    near_iou = np.count_nonzero(radius < 0.25) / np.count_nonzero(radius < R_TRUE)     # the small one is inside
+    assert scores["iou_near"] == pytest.approx(near_iou, abs=0.01) and scores["iou_near"] < scores["iou"] - 0.1
+    # Without the uniform points' kind (no manifest) there is no uniform IoU, only the near one.
+    unknown = _mesh_metrics(predicted_sphere(0.25), points, seed=0, uniform=None)
+    assert unknown["iou"] is None and unknown["iou_near"] == scores["iou_near"]
     assert scores["chamfer_e3"] == pytest.approx(2.5, rel=0.05)
     assert scores["normal_consistency"] > 0.99
 
 
 def test_no_mesh_gives_no_numbers():
-    assert _mesh_metrics(None, truth_points(100), seed=0) == {"chamfer_e3": None, "normal_consistency": None, "iou": None}
+    assert _mesh_metrics(None, truth_points(100), seed=0, uniform=UNIFORM_KIND) == {
+        "chamfer_e3": None, "normal_consistency": None, "iou": None, "iou_near": None}
 
 
 def test_ssim_of_constant_images_is_its_closed_form():

@@ -16,7 +16,7 @@ from model.config import tiny
 from model.fields import ConditionedField, SDFField
 from model.meshing import (MeshResult, export_mesh, extract_field_mesh, extract_mesh, field_albedo, field_sdf,
                            person_bounds)
-from model.normalise import DEPTH_HALF_RANGE_M
+from model.normalise import SCENE_HALF_EXTENT_M
 
 CENTRE = torch.tensor([0.05, -0.02, 2.5])
 RADIUS = 0.3
@@ -188,7 +188,7 @@ def test_field_adapters_evaluate_one_example():
     with torch.no_grad():
         d, albedo = field(points)
         for i in range(2):
-            torch.testing.assert_close(field_sdf(field, i)(points[i]), d[i] * DEPTH_HALF_RANGE_M)
+            torch.testing.assert_close(field_sdf(field, i)(points[i]), d[i] * SCENE_HALF_EXTENT_M)
             torch.testing.assert_close(field_albedo(field, i)(points[i]), albedo[i])
     assert not torch.allclose(d[0], d[1])
     with pytest.raises(IndexError):
@@ -207,7 +207,7 @@ def test_mesh_of_the_initial_field():
     mesh = result.mesh
     assert mesh.is_watertight and mesh.volume > 0
     radius = np.linalg.norm(mesh.vertices - [0.0, 0.0, 3.1], axis=1)
-    assert abs(radius.mean() - cfg.init_radius * DEPTH_HALF_RANGE_M) < 0.02
+    assert abs(radius.mean() - cfg.init_radius * SCENE_HALF_EXTENT_M) < 0.02
     albedo = mesh.vertex_attributes["albedo_linear"]
     assert albedo.shape == (len(mesh.vertices), 3) and ((albedo > 0.4) & (albedo < 0.6)).all()
     assert result.evaluations < 0.5 * result.dense_evaluations

@@ -14,7 +14,7 @@ import torch
 from model.config import NetworkConfig, paper, tiny
 from model.fields import (ConditionedField, PositionalEncoding, SDFField, ShadingNet, SharpSoftplus, count_parameters,
                           project, sample_features)
-from model.normalise import DEPTH_HALF_RANGE_M
+from model.normalise import SCENE_HALF_EXTENT_M
 from model.unet import FeatureNet, GeneratorNet, timestep_embedding
 
 CFG = tiny().network
@@ -199,10 +199,10 @@ def test_geometric_init_is_a_sphere_in_the_frustum():
         assert d.shape == (B, 1) and albedo.shape == (B, 1, 3)
         assert (d + radius).abs().max() < 0.05, d
         for r in (0.1, 0.3, 0.5):
-            d, albedo = field(centre + dirs * r * DEPTH_HALF_RANGE_M)
+            d, albedo = field(centre + dirs * r * SCENE_HALF_EXTENT_M)
             assert (d - (r - radius)).abs().max() < 0.05, (r, d)
         assert ((albedo > 0.4) & (albedo < 0.6)).all()                    # mid-grey at init
-    uv = project(centre + dirs * radius * DEPTH_HALF_RANGE_M, camera(CFG.resolution))
+    uv = project(centre + dirs * radius * SCENE_HALF_EXTENT_M, camera(CFG.resolution))
     assert ((uv >= 0) & (uv <= CFG.resolution - 1)).all()                # the initial surface is in view
 
 

@@ -13,6 +13,7 @@ from model import normalise
 from model.normalise import ALBEDO, BACKGROUND, DEPTHS, NORMALS
 
 Z_REF = 2.5
+DEPTH_SCALE = 0.25     # metres per unit; the scene volume (1 m) is then +-4 units
 
 
 def hand_pixel() -> tuple[np.ndarray, np.ndarray]:
@@ -22,8 +23,8 @@ def hand_pixel() -> tuple[np.ndarray, np.ndarray]:
     stored[ALBEDO[1]], expected[ALBEDO[1]] = (0.0, 0.75, 0.125), (-1.0, 0.5, -0.75)
     stored[NORMALS[0]] = expected[NORMALS[0]] = (0.0, 0.6, -0.8)                          # unchanged
     stored[NORMALS[1]] = expected[NORMALS[1]] = (0.0, -0.6, 0.8)
-    stored[DEPTHS[0]], expected[DEPTHS[0]] = 2.25, -0.25                                   # (z - z_ref) / 1 m
-    stored[DEPTHS[1]], expected[DEPTHS[1]] = 4.0, 1.0                                      # 1.5 clipped to 1
+    stored[DEPTHS[0]], expected[DEPTHS[0]] = 2.375, -0.5                                   # (z - z_ref) / 0.25 m
+    stored[DEPTHS[1]], expected[DEPTHS[1]] = 4.0, 4.0                                      # 6 clipped to 1 m / 0.25 m
     return stored, expected
 
 
@@ -31,17 +32,53 @@ def test_normalise_x0_by_hand_in_both_layouts():
     stored, expected = hand_pixel()
     x0 = np.stack([stored, stored])[None]                       # (1, 2, 14): a foreground and a background pixel
     mask = np.array([[1, 0]])
-    out = normalise.normalise_x0(x0, mask, Z_REF)
+    out = normalise.normalise_x0(x0, mask, Z_REF, DEPTH_SCALE)
     np.testing.assert_array_equal(out[0, 0], expected)
     assert (out[0, 1] == BACKGROUND).all()
     channel_first = normalise.normalise_x0(torch.from_numpy(x0).permute(2, 0, 1), torch.from_numpy(mask), Z_REF,
-                                           channel_axis=0)
+                                           DEPTH_SCALE, channel_axis=0)
     np.testing.assert_array_equal(channel_first.permute(1, 2, 0).numpy(), out)
     # On the foreground the inverse gives the stored values back, except the clipped back depth.
-    back = normalise.denormalise_x0(out[0, 0], Z_REF)
+    back = normalise.denormalise_x0(out[0, 0], Z_REF, DEPTH_SCALE)
     unclipped = np.ones(14, bool)
     unclipped[DEPTHS[1]] = False
     np.testing.assert_allclose(back[unclipped], stored[unclipped], atol=1e-7)
+
+
+def test_depth_scale_is_independent_of_the_scene_volume():
+    """The first wave's 1 m gives the old values; any scale clips at the same 1 m of scene volume."""
+    stored, _ = hand_pixel()
+    old = normalise.normalise_x0(stored[None], np.ones(1), Z_REF, 1.0)[0]
+    assert old[DEPTHS[0]] == pytest.approx(-0.125) and old[DEPTHS[1]] == 1.0           # 1.5 m clipped at 1 m
+    for scale in (0.1, 0.25, 0.5):
+        half = normalise.x0_half_range(scale)
+        assert (half[np.r_[ALBEDO[0], ALBEDO[1], NORMALS[0], NORMALS[1]]] == 1).all()
+        assert half[DEPTHS[0]] == pytest.approx(normalise.SCENE_HALF_EXTENT_M / scale)
+        out = normalise.normalise_x0(stored[None], np.ones(1), Z_REF, scale)[0]
+        assert out[DEPTHS[1]] * scale == pytest.approx(normalise.SCENE_HALF_EXTENT_M)
+
+
+class _Obs:
+    def __init__(self, albedo=True, normals=True, depth=True, back=True):
+        self.albedo, self.normals, self.depth, self.back = albedo, normals, depth, back
+
+
+def test_observed_channels_of_the_ablations():
+    channels = lambda *slices: sorted(c for s in slices for c in range(s.start, s.stop))  # noqa: E731
+    assert normalise.observed_channels(_Obs()).all()
+    assert list(np.flatnonzero(normalise.observed_channels(_Obs(depth=False)))) == channels(*ALBEDO, *NORMALS)
+    assert list(np.flatnonzero(normalise.observed_channels(_Obs(normals=False)))) == channels(*ALBEDO, *DEPTHS)
+    assert list(np.flatnonzero(normalise.observed_channels(_Obs(back=False)))) == channels(ALBEDO[0], NORMALS[0],
+                                                                                          DEPTHS[0])
+
+
+def test_srgb_encode_has_finite_gradients_at_black_and_the_toe():
+    x = torch.tensor([0.0, 0.0031308, 0.01, 0.5, 1.0], dtype=torch.float64, requires_grad=True)
+    y = normalise.srgb_encode(x)
+    y.sum().backward()
+    assert torch.isfinite(x.grad).all() and x.grad[0] == pytest.approx(12.92)
+    # The standard's values: 0.5 linear -> 0.7354 encoded, 0.01 -> 0.0998.
+    assert float(y[3]) == pytest.approx(0.735357, abs=1e-5) and float(y[2]) == pytest.approx(0.099853, abs=1e-5)
 
 
 def look_at_origin(centre) -> np.ndarray:

@@ -126,7 +126,7 @@ def test_eval_writes_json_and_a_paper_style_table(trained, tmp_path, capsys):
     from model.evaluate import _image_metrics
     model, cfg = load_model(checkpoint)
     key = next(iter(report["examples"]))
-    cond = from_shard_example(root / "shards", key, cfg.network.resolution)
+    cond = from_shard_example(root / "shards", key, cfg)
     again = sample(model, cfg, cond, num_samples=2, steps=2, mesh_resolution=32, render_surface=True)
     for i, row in enumerate(report["examples"][key]["samples"]):
         surface = _image_metrics(again["x0_surface"][i], cond, shaded_images(model, cond, again["x0_surface"])[i])
@@ -134,6 +134,26 @@ def test_eval_writes_json_and_a_paper_style_table(trained, tmp_path, capsys):
         for name in ("albedo_back_psnr", "normal_front_angle", "shaded_front_psnr"):
             assert row[name] == pytest.approx(surface[name]) and row["x0bar_" + name] == pytest.approx(generated[name])
         assert row["albedo_back_psnr"] != row["x0bar_albedo_back_psnr"]   # two different things were scored
+    # The shaded front is scored in the image's encoding: the linear C = A s, clipped and sRGB-encoded
+    # by the standard's formula written out here, against the conditioning image (issue 16, item 6).
+    from model.metrics import psnr
+    linear = np.clip(shaded_images(model, cond, again["x0_surface"])[0], 0.0, 1.0)
+    encoded = np.where(linear <= 0.0031308, 12.92 * linear, 1.055 * np.maximum(linear, 0.0031308) ** (1 / 2.4) - 0.055)
+    image01 = (cond.image[0].permute(1, 2, 0).numpy() + 1) / 2
+    mask = cond.mask[0, 0].numpy() > 0
+    assert report["examples"][key]["samples"][0]["shaded_front_psnr"] == pytest.approx(psnr(encoded, image01, mask))
+    # SSIM's windows cross the silhouette: outside the mask the prediction is the image's background.
+    from model.metrics import ssim
+    encoded[~mask] = image01[~mask]
+    assert report["examples"][key]["samples"][0]["shaded_front_ssim"] == pytest.approx(
+        ssim(encoded, image01, data_range=1.0, mask=mask))
+    # Both IoUs: the uniform one from the dataset manifest's point settings, the near-point one beside it.
+    rows = report["examples"][key]["samples"]
+    assert any(row["chamfer_e3"] is not None for row in rows)        # a mesh was scored
+    for row in rows:
+        if row["chamfer_e3"] is not None:
+            assert row["iou"] is not None and row["iou_near"] is not None
+    assert "IoU near" in table
 
 
 def test_render_surface_is_the_render_of_the_last_surface(trained):
@@ -141,20 +161,21 @@ def test_render_surface_is_the_render_of_the_last_surface(trained):
     render of the features the sampler's last step saw; with render steps it is the last x0."""
     root, checkpoint = trained
     model, cfg = load_model(checkpoint)
-    cond = from_shard_example(root / "shards", "synth_person_v000", cfg.network.resolution)
+    cond = from_shard_example(root / "shards", "synth_person_v000", cfg)
     final = sample(model, cfg, cond, num_samples=2, steps=3, render_every=0, mesh_resolution=32, render_surface=True)
     plain = sample(model, cfg, cond, num_samples=2, steps=3, render_every=0, mesh_resolution=32)
     assert torch.equal(plain["x0"], final["x0"]) and plain["x0_surface"] is None
     # Rebuild x_1 as the sampler does (3 DDIM steps from seeds 0 and 1) and render its surface.
     trace = {}
     x_T, generators = initial_noise((14, *cond.mask.shape[2:]), [0, 1])
-    ddim_sample(make_denoiser(model, cond, 2, 1.0, trace), x_T, cond.mask.expand(2, -1, -1, -1),
-                Diffusion(cfg.diffusion), 3, 0.0, generators, FINAL_ONLY)
+    observed = cond.mask.expand(2, -1, -1, -1) * model.observed.view(1, -1, 1, 1)
+    ddim_sample(make_denoiser(model, cond, 2, 1.0, trace), x_T, observed, Diffusion(cfg.diffusion), 3, 0.0,
+                generators, FINAL_ONLY, half_range=model.x0_half_range)
     x_1, t_1 = trace["last"]
     with torch.no_grad():
         features, _, _ = model.features(x_1, cond.image.expand(2, -1, -1, -1), t_1)
     expected = render_image(model, features, cond.K.expand(2, -1, -1), cond.z_ref.expand(2),
-                            cond.mask.expand(2, -1, -1, -1)).clamp(-1, 1)
+                            cond.mask.expand(2, -1, -1, -1))
     torch.testing.assert_close(final["x0_surface"], expected)
     assert not torch.equal(final["x0_surface"], final["x0"])      # the render, not generate's x0
     every = sample(model, cfg, cond, num_samples=1, steps=2, render_every=1, mesh_resolution=32, render_surface=True)

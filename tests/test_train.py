@@ -12,9 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from dataprep.execute import run_job
-from dataprep.jobs import parse_job
-from dataprep.synth import write_synth_inputs
+from conftest import synth_person_shards
 from model.config import load_config
 from model.losses import TERMS
 from model.train import CHECKPOINT, NonFiniteLoss, train
@@ -27,10 +25,7 @@ JOB = {"seed": 3, "image": {"resolution": 64}, "camera": {"views_per_scan": 8, "
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
-    root = tmp_path_factory.mktemp("train_data")
-    scans, hdris = write_synth_inputs(root / "inputs")
-    assert run_job(parse_job(JOB), scans, hdris, root / "shards", workers=0, progress=False).ok
-    return root / "shards"
+    return synth_person_shards(tmp_path_factory.mktemp("train_data"), JOB)
 
 
 def _config(tmp_path, **train):
