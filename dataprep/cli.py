@@ -154,7 +154,7 @@ def _demo(args) -> int:
         # ... and sample from it: 3 plausible humans for the first example's image.
         from model.sample import from_shard_example, load_model, sample, write_outputs
         model, cfg = load_model(trained["checkpoint"])
-        cond = from_shard_example(dataset, preview[0], cfg.network.resolution)
+        cond = from_shard_example(dataset, preview[0], cfg)
         drawn = sample(model, cfg, cond, num_samples=3, steps=20, mesh_resolution=96)
         written = write_outputs(model, cond, drawn, args.out / "samples")
         result["sampling"] = {"key": cond.key, "out": str(args.out / "samples"), "meshes": written["meshes"],

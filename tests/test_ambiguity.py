@@ -23,7 +23,10 @@ on every seed:
   than any mode and its colour coordinate within 0.25 of 0.5, but by as little as 0.021 in RMSE
   and 0.036 in the coordinate, which is no margin against a seventh seed or another CPU.
 The full preset shows the colour claims (docs/ambiguity.md, Results). The geometry factor
-(backpack or not) did not reproduce at any budget.
+(backpack or not) did not reproduce at any budget, nor with any change of the geometry table
+(issue 16: depth over 0.25 m, per-type x0 losses, the mask term, min-SNR weighting; x_t shape
+response 0.00 in every full run), so no geometry threshold is asserted here; stated before the
+CI run of issue 16: the two thresholds above are unchanged.
 """
 from __future__ import annotations
 
@@ -53,8 +56,13 @@ def results(tmp_path_factory) -> dict:
                  "mode_scatter_generated.png"):
         assert (out / "figures" / name).stat().st_size > 0
     report = (out / "report.md").read_text()
-    assert "Mode coverage" in report and "follow the back colour in x_t" in report
-    return json.loads((out / "results.json").read_text())
+    assert "Mode coverage" in report and "follow the back colour in x_t" in report and "Per test input" in report
+    results = json.loads((out / "results.json").read_text())
+    # The geometry diagnostics are reported (docs/ambiguity.md, geometry table), not asserted: the
+    # full preset shows no shape response in any variant, so the CI budget cannot show one either.
+    assert all(math.isfinite(row["shape_response"]) for row in results["xt_response"].values())
+    assert set(results["per_input"]) == {"surface", "generated"}
+    return results
 
 
 @pytest.fixture(scope="module")

@@ -163,6 +163,18 @@ def test_demo_renders_verifies_and_previews_a_dataset(tmp_path, capsys):
     assert report["previewed"] == ["synth_person_v000", "synth_person_v001"]
 
 
+@pytest.mark.slow
+def test_demo_with_training_samples_from_its_checkpoint(tmp_path, capsys):
+    """The README's main command end to end (its default job; 2 training steps instead of 50):
+    render, verify, train, then sample 3 humans from the checkpoint."""
+    out = tmp_path / "demo"
+    assert dataprep_cli.main(["demo", "--out", str(out), "--train-steps", "2"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["verify_problems"] == 0 and report["training"]["steps"] == 2
+    assert report["sampling"]["key"] == report["previewed"][0]
+    assert (out / "samples" / "summary.json").is_file() and (out / "samples" / "sample_02.exr").is_file()
+
+
 # -------------------------------------------------------------------------------- bad input
 
 def test_view_of_a_missing_scan_exits_2_naming_the_path(tmp_path, capsys):
