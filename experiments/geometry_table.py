@@ -52,6 +52,8 @@ def row(name: str, results: dict) -> list[str]:
                   f"{per[kind]['min_colour_side']:.2f}", "yes" if per[kind]["goal_met"] else "no"]
     cells += [" / ".join(f"{xt[t].get('shape_response', float('nan')):.2f}" for t in xt),
               " / ".join(f"{xt[t]['response']:.2f}" for t in xt)]
+    front = results["best_of_n"]["surface"]["albedo_front_psnr"]["mean"]
+    cells.append(f"{front:.2f}")
     training = results["seconds"]["training"]["diffusion"]
     cells.append(f"{training['s_per_step']:.3f}")
     return cells
@@ -62,7 +64,8 @@ def table(out: Path) -> str:
     for kind in KINDS.values():
         header += [f"{kind}: shape valid", "pack", "min per input (plain, pack)", "colour valid",
                    "min per input (blue, red)", "goal"]
-    header += ["x_t shape response (t = 100 / 300 / 500)", "x_t colour response", "s / step"]
+    header += ["x_t shape response (t = 100 / 300 / 500)", "x_t colour response",
+               "3D sample front albedo PSNR (dB, mean)", "s / step"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     missing = []
     for name in ORDER:
