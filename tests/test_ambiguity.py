@@ -4,7 +4,8 @@ end to end at a 1,500-step budget, asserting only what that budget shows on ever
 
 Budget: 339-408 s per run on a 2-core Intel Xeon (the slower of the two machines CI has met),
 alone, 6 seeds; 342-489 s inside three fresh-clone `.ci/run`s (the last on a slower spell of the
-shared machine). It runs under TIMEOUT_S, 2.5-3.5 times that.
+shared machine); 362 s inside the fresh-clone `.ci/run` after issue 16's changes (mask term +7% per
+step; a niced training shared the machine). It runs under TIMEOUT_S, 2.5-3.5 times that.
 
 Asserted, with thresholds set from the spread over those seeds (experiments.claims computes every
 figure; `python -m experiments.seed_spread` regenerates the table):

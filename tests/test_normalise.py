@@ -76,6 +76,7 @@ def test_srgb_encode_has_finite_gradients_at_black_and_the_toe():
     x = torch.tensor([0.0, 0.0031308, 0.01, 0.5, 1.0], dtype=torch.float64, requires_grad=True)
     y = normalise.srgb_encode(x)
     y.sum().backward()
+    y = y.detach()
     assert torch.isfinite(x.grad).all() and x.grad[0] == pytest.approx(12.92)
     # The standard's values: 0.5 linear -> 0.7354 encoded, 0.01 -> 0.0998.
     assert float(y[3]) == pytest.approx(0.735357, abs=1e-5) and float(y[2]) == pytest.approx(0.099853, abs=1e-5)
