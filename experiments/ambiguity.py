@@ -462,6 +462,8 @@ def main(argv=None) -> int:
                         help="train and score the diffusion model only (no baseline, no render strategies)")
     parser.add_argument("--data-from", type=Path, default=None,
                         help="use the rendered inputs and data of this earlier run of the same preset")
+    parser.add_argument("--train-only", action="store_true",
+                        help="stop after training (run again without it to evaluate)")
     args = parser.parse_args(argv)
     preset = PRESETS[args.preset]
     if args.train_steps is not None:
@@ -480,6 +482,8 @@ def main(argv=None) -> int:
         scans, hdri = make_inputs(out)
         render_seconds = render(out, preset, scans, hdri, log)
     training = train_models(out, preset, log, args.variant, names)
+    if args.train_only:
+        return 0
     report = evaluate(out, preset, log, names)
     report["variant"] = {"name": args.variant, "what": VARIANTS[args.variant][1]}
     report["seconds"] = {"render": render_seconds, "training": training,

@@ -6,7 +6,9 @@ each measured.
 
 `default` runs first and in full (both models, the render strategies, the figures); every other
 variant trains the diffusion model alone on default's rendered data (`--hypothesis --data-from`),
-two variants side by side (one torch thread each, as the experiment trains its two models).
+two variants side by side (one torch thread each, as the experiment trains its two models), then
+evaluates them one after the other: two 2-thread evaluations side by side ran ~10x slower than
+one (OpenMP threads oversubscribing 2 cores), and running them in turn changes no float.
 Every run resumes where it stopped, so a killed table continues; `--table-only` rewrites
 table.md from the runs' results.json without training.
 """
@@ -35,11 +37,15 @@ def run_variants(out: Path, preset: str, names: list[str]) -> None:
         subprocess.run(command("default"), check=True)
     rest = [name for name in names if name != "default"]
     for pair in (rest[i:i + 2] for i in range(0, len(rest), 2)):
-        procs = [subprocess.Popen(command(name), stdout=open(out / f"{name}.log", "a"), stderr=subprocess.STDOUT)
-                 for name in pair]
+        procs = [subprocess.Popen(command(name) + ["--train-only"], stdout=open(out / f"{name}.log", "a"),
+                                  stderr=subprocess.STDOUT) for name in pair]
         for name, proc in zip(pair, procs):
             if proc.wait() != 0:
                 raise SystemExit(f"variant {name} failed; see {out / (name + '.log')}; rerun to resume")
+        for name in pair:        # training is complete: this run only evaluates
+            with open(out / f"{name}.log", "a") as log:
+                if subprocess.run(command(name), stdout=log, stderr=subprocess.STDOUT).returncode != 0:
+                    raise SystemExit(f"variant {name} failed; see {out / (name + '.log')}; rerun to resume")
 
 
 def row(name: str, results: dict) -> list[str]:

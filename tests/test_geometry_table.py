@@ -41,3 +41,29 @@ def test_table_lists_runs_in_order_and_names_the_missing(tmp_path):
     header = text.splitlines()[0].count(" | ") + 1
     assert all(r.count(" | ") + 1 == header for r in rows)
     assert "Not run yet: depth_scale, type_average, min_snr, wide." in text
+
+
+def test_variants_train_in_pairs_and_evaluate_one_at_a_time(tmp_path, monkeypatch):
+    """The schedule: default alone; then each pair trains side by side (--train-only, both started
+    before either is waited for) and the two evaluations run one after the other."""
+    events = []
+
+    class FakeProcess:
+        def __init__(self, args, **kwargs):
+            events.append(("start", args[args.index("--out") + 1].rsplit("/", 1)[-1], "--train-only" in args))
+
+        def wait(self):
+            events.append(("wait",))
+            return 0
+
+    def fake_run(args, **kwargs):
+        events.append(("run", args[args.index("--out") + 1].rsplit("/", 1)[-1], "--train-only" in args))
+        return type("Done", (), {"returncode": 0})()
+
+    monkeypatch.setattr(geometry_table.subprocess, "Popen", FakeProcess)
+    monkeypatch.setattr(geometry_table.subprocess, "run", fake_run)
+    geometry_table.run_variants(tmp_path, "ci", ["default", "first_wave", "depth_scale", "min_snr"])
+    assert events == [("run", "default", False),
+                      ("start", "first_wave", True), ("start", "depth_scale", True), ("wait",), ("wait",),
+                      ("run", "first_wave", False), ("run", "depth_scale", False),
+                      ("start", "min_snr", True), ("wait",), ("run", "min_snr", False)]
