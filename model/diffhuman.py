@@ -35,6 +35,8 @@ class DiffHuman(nn.Module):
         self.register_buffer("observed", torch.from_numpy(observed_channels(obs)), persistent=False)
         half = torch.from_numpy(x0_half_range(obs.depth_scale_m)) * self.observed
         self.register_buffer("x0_half_range", half.view(1, -1, 1, 1), persistent=False)
+        from .losses import x0_channel_weights   # losses imports this module
+        self.register_buffer("x0_weights", x0_channel_weights(obs), persistent=False)
 
     def forward(self, batch: dict, diffusion, cfg: Config, generator: torch.Generator) -> dict:
         """Every loss term for one batch (model.losses). Training calls the model through this

@@ -188,7 +188,7 @@ def training_losses(model: DiffHuman, batch: dict, diffusion: Diffusion, cfg: Co
 
     fg = mask[:, 0] > 0
     x0_cl, image01 = channels_last(x0), (channels_last(image) + 1) / 2
-    weights = x0_channel_weights(cfg.observations)
+    weights = model.x0_weights          # x0_channel_weights(cfg.observations), computed once per model
     per_t = timestep_weight(diffusion, t, cfg)
     losses = {"vlb_generate": masked_x0_mse(channels_last(x0_bar), x0_cl, fg, weights, per_t)}
     albedo_bar, normals_bar = shading_inputs(channels_last(x0_bar))
