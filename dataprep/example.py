@@ -10,6 +10,7 @@ import numpy as np
 
 from . import schema
 from .cameras import Camera
+from .denoise import DenoiseSettings, denoise_example
 from .hdri import Environment
 from .observe import observe
 from .scan import Scan
@@ -17,8 +18,9 @@ from .scene import RenderScene
 from .shade import shade
 from .timing import Timings
 from .variant import current as current_variant
+from .variant import render_threads
 
-VERSIONED_PACKAGES = ("diffhuman-toolkit", "mitsuba", "drjit", "numpy", "trimesh", "pymeshlab", "OpenEXR")
+VERSIONED_PACKAGES = ("diffhuman-toolkit", "mitsuba", "drjit", "numpy", "trimesh", "pymeshlab", "OpenEXR", "pyoidn")
 
 
 def software_versions() -> dict:
@@ -46,8 +48,10 @@ class Lighting:
 
 def render_example(rs: RenderScene, scan: Scan, environment: Environment | None, camera: Camera,
                    lighting: Lighting, *, spp: int, seed: int, example_id: str,
-                   timings: Timings | None = None) -> tuple[dict, dict]:
-    """Render the shaded RGB and the observation set for one camera; returns (layers, metadata)."""
+                   timings: Timings | None = None, denoise: DenoiseSettings | None = None) -> tuple[dict, dict]:
+    """Render the shaded RGB and the observation set for one camera; returns (layers, metadata).
+
+    With ``denoise``, the RGB is denoised with the front albedo and normals as guides (dataprep.denoise)."""
     timings = timings or Timings()
     scale = 1.0
     if environment is not None:
@@ -58,6 +62,10 @@ def render_example(rs: RenderScene, scan: Scan, environment: Environment | None,
     rgba = timings.measure("shaded_rgb", shade, rs, camera, spp, seed)
     maps = observe(rs, camera, timings)
     layers = {"rgb": rgba, **maps}
+    denoised = None
+    if denoise is not None:
+        # On the renderer's own threads: the denoiser runs between two path-traced images.
+        denoised = timings.measure("denoise", denoise_example, layers, denoise, render_threads())
     meta = {
         "schema_version": schema.SCHEMA_VERSION,
         "example_id": example_id,
@@ -71,7 +79,7 @@ def render_example(rs: RenderScene, scan: Scan, environment: Environment | None,
             "mean_luminance": environment.mean_luminance, "normalisation": environment.normalisation,
             "scale": scale},
         "seed": int(seed),
-        "render": {"spp": int(spp), "sampler": rs.sampler, "integrator": "path", "hide_emitters": True, "rfilter": "box",
+        "render": {"spp": int(spp), "denoise": denoised, "sampler": rs.sampler, "integrator": "path", "hide_emitters": True, "rfilter": "box",
                    "geometry_maps": "one ray through each pixel centre; back = reversed ray from beyond "
                                     "the bounding sphere (inverted z-buffer); pixels whose rays may have "
                                     "slipped through a mesh edge traced again 1/1000 px off centre "

@@ -15,6 +15,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .denoise import DENOISERS, QUALITIES, DenoiseSettings, check_available
 from .points import PointSettings
 from .schema import LOSSLESS_COMPRESSIONS
 from .shade import DEFAULT_SAMPLER, SAMPLERS, check_sampler
@@ -49,10 +50,20 @@ class RenderSpec:
     spp: int = 64                    # samples per pixel of the shaded RGB (a full grid with multijitter)
     max_depth: int = 8               # path length limit of the path tracer
     sampler: str = DEFAULT_SAMPLER   # "multijitter" (stratified) or "independent" (dataprep.shade)
+    denoise: str = "none"            # "oidn": Open Image Denoise on the RGB, guided by the maps (dataprep.denoise)
+    denoise_quality: str = "high"    # OIDN filter quality: "high", "balanced" or "fast"
+    keep_noisy: bool = False         # with denoise: also keep the raw RGB as the layer rgb_noisy
 
     def validate(self) -> "RenderSpec":
         check_sampler(self.sampler, self.spp)
+        if self.keep_noisy and self.denoise == "none":
+            raise ValueError("keep_noisy = true needs denoise = \"oidn\" (without a denoiser the RGB is the raw one)")
+        check_available(self.denoise)
         return self
+
+    @property
+    def denoise_settings(self) -> DenoiseSettings | None:
+        return DenoiseSettings.chosen(self.denoise, self.denoise_quality, self.keep_noisy)
 
 
 @dataclass(frozen=True)
@@ -95,8 +106,19 @@ class JobSpec:
         return dataclasses.asdict(self)
 
     def fingerprint(self) -> str:
-        """sha256 of the canonical JSON of every field (defaults included)."""
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+        """sha256 of the canonical JSON of every field (defaults included), except the keys added
+        after datasets existed (ADDED_LATER) while they hold their defaults: such a job renders
+        the same images, maps and points today as before the keys existed (its metadata only gains
+        ``render.denoise: null``), so its datasets keep their fingerprint and still resume."""
+        fields = self.to_dict()
+        for (section, key), default in ADDED_LATER.items():
+            if fields[section][key] == default:
+                del fields[section][key]
+        return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()
+
+
+# (section, key) -> its default; see JobSpec.fingerprint.
+ADDED_LATER = {("render", "denoise"): "none", ("render", "denoise_quality"): "high", ("render", "keep_noisy"): False}
 
 
 CHOICES = {
@@ -105,6 +127,8 @@ CHOICES = {
     ("lighting", "rotation"): ("random", "fixed"),
     ("output", "compression"): LOSSLESS_COMPRESSIONS,
     ("render", "sampler"): SAMPLERS,
+    ("render", "denoise"): DENOISERS,
+    ("render", "denoise_quality"): QUALITIES,
 }
 POSITIVE = {("image", "resolution"), ("camera", "views_per_scan"), ("render", "spp"), ("render", "max_depth"),
             ("camera", "margin"), ("output", "examples_per_shard")}
@@ -114,6 +138,10 @@ NON_NEGATIVE = {("camera", "yaw_span_deg"), ("camera", "yaw_jitter_deg"), ("came
 
 def _convert(path, key: str, kind, value):
     """One TOML value -> the field's type, or JobError."""
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise JobError(path, key, f"expected true or false, got {value!r}")
+        return value
     if kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise JobError(path, key, f"expected an integer, got {value!r}")

@@ -60,7 +60,11 @@ DEPTH_BACK = Layer("depth_back", ("z",), "float",
 OBSERVATION_LAYERS = (ALBEDO_FRONT, ALBEDO_BACK, NORMAL_FRONT, NORMAL_BACK, DEPTH_FRONT, DEPTH_BACK)
 OBSERVATION_CHANNELS = sum(len(layer.channels) for layer in OBSERVATION_LAYERS)
 LAYERS = (RGB, MASK) + OBSERVATION_LAYERS
-LAYERS_BY_NAME = {layer.name: layer for layer in LAYERS}
+# Written only when asked (`[render] keep_noisy = true` with `denoise = "oidn"`, docs/jobs.md).
+RGB_NOISY = Layer("rgb_noisy", ("R", "G", "B", "A"), "half",
+                  "the shaded RGB as path traced, before denoising (same A as rgb)", (0.0, np.inf), 0.0)
+OPTIONAL_LAYERS = (RGB_NOISY,)
+LAYERS_BY_NAME = {layer.name: layer for layer in LAYERS + OPTIONAL_LAYERS}
 
 # EXR compressions we accept: lossless only (PXR24 is lossy for float32, B44/DWA always lossy).
 LOSSLESS_COMPRESSIONS = ("none", "rle", "zips", "zip", "piz")

@@ -100,3 +100,10 @@ def _llvm_usable() -> bool:
 def current() -> str | None:
     """The variant chosen in this process, or None before :func:`mitsuba` was called."""
     return _chosen
+
+
+def render_threads() -> int:
+    """The CPU threads the renderer was given (executors set it per worker process)."""
+    mitsuba()
+    import drjit as dr
+    return max(1, dr.thread_count())

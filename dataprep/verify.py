@@ -41,7 +41,7 @@ import numpy as np
 from .exr import ExrError, decode_example
 from .manifest import MANIFEST
 from .points import POINT_ARRAYS
-from .schema import LAYERS, OBSERVATION_LAYERS, SCHEMA_VERSION
+from .schema import LAYERS, OBSERVATION_LAYERS, OPTIONAL_LAYERS, SCHEMA_VERSION
 from .shards import ShardError, decode_npz, file_sha256, iter_members, EXTENSIONS
 
 NORMAL_TOLERANCE = 1e-2        # |n| - 1 for half-precision normal maps
@@ -80,7 +80,7 @@ def check_layers(layers: dict[str, np.ndarray], resolution: int | None = None) -
     if resolution is not None and shape != (resolution, resolution):
         problems.append(f"resolution {shape[1]}x{shape[0]}, the job's image.resolution is {resolution}")
     finite = True
-    for layer in LAYERS:
+    for layer in LAYERS + tuple(o for o in OPTIONAL_LAYERS if o.name in layers):
         ok = np.isfinite(layers[layer.name]).all(axis=-1)
         if not ok.all():
             problems.append(f"{layer.name} is not finite at {_first(~ok)}")
@@ -125,6 +125,10 @@ def check_layers(layers: dict[str, np.ndarray], resolution: int | None = None) -
     bad = (alpha == 0) & (rgb != 0).any(axis=-1)
     if bad.any():
         problems.append(f"rgb is not premultiplied: non-zero where rgb.A = 0 at {_first(bad)}")
+    if "rgb_noisy" in layers:  # the raw RGB beside a denoised one: the denoiser never touches coverage
+        bad = layers["rgb_noisy"][..., 3] != alpha
+        if bad.any():
+            problems.append(f"rgb_noisy.A differs from rgb.A at {_first(bad)}")
     return problems
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 from .cameras import framed_camera
 from .canonical import canonicalise
 from .clean import clean_scan
+from .denoise import DenoiseSettings
 from .example import Lighting, render_example
 from .exr import write_example
 from .hdri import Environment, load_environment
@@ -38,6 +39,13 @@ class ViewSettings:
     max_faces: int | None = None     # decimate to this face budget (None: keep all faces)
     target_height: float | None = None  # metres; None keeps the scan's own (metric) height
     compression: str = "zip"         # EXR compression (lossless only)
+    denoise: str = "none"            # "oidn": denoise the RGB with the maps as guides (dataprep.denoise)
+    denoise_quality: str = "high"    # OIDN filter quality
+    keep_noisy: bool = False         # with denoise: keep the raw RGB as the layer rgb_noisy
+
+    @property
+    def denoise_settings(self) -> DenoiseSettings | None:
+        return DenoiseSettings.chosen(self.denoise, self.denoise_quality, self.keep_noisy)
 
 
 def prepare_scan(path: Path, max_faces: int | None = None, target_height: float | None = None) -> Scan:
@@ -70,7 +78,7 @@ def render_views(scan: Scan, environment: Environment | None, out: Path, yaws_de
         camera = camera_for(radius, yaw, settings)
         layers, meta = render_example(rs, scan, environment, camera, lighting or Lighting(),
                                       spp=settings.spp, seed=settings.seed + k, example_id=example_id,
-                                      timings=timings)
+                                      timings=timings, denoise=settings.denoise_settings)
         meta["view"] = {"index": k, "yaw_deg": yaw, "pitch_deg": settings.pitch_deg}
         timings.measure("exr_write", write_example, out / f"{example_id}.exr", layers, settings.compression)
         (out / f"{example_id}.json").write_text(json.dumps(meta, indent=1))

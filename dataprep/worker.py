@@ -30,10 +30,10 @@ from .scan import ScanError
 from .scans import ScanSource, load_scan
 from .scene import bounding_sphere, build_scene
 from .timing import Timings
-from .variant import mitsuba
+from .variant import render_threads
 
 RECORDS_DIR = "records"
-STAGES = {"load": ("load",), "rgb": ("shaded_rgb",), "geometry": ("geometry_maps",),
+STAGES = {"load": ("load",), "rgb": ("shaded_rgb", "denoise"), "geometry": ("geometry_maps",),
           "points": ("points",), "write": ("encode", "write")}
 
 
@@ -129,7 +129,7 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
                 where = error.path if isinstance(error, ScanError) else source.mesh  # the HDRI or the scan
                 failures.append(_failure(source, where, error, [task.key]))
 
-    with exr_threads(_render_threads()), \
+    with exr_threads(render_threads()), \
             concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="finish") as finisher:
         for scan_id in shard.scan_ids:
             source = sources[scan_id]
@@ -161,7 +161,8 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
                         scene.set_environment_map(environment)
                     layers, meta = render_example(scene, scan, environment, camera,
                                                   Lighting(task.rotation_deg, task.ev), spp=job.render.spp,
-                                                  seed=task.seed & 0xFFFFFFFF, example_id=task.key, timings=timings)
+                                                  seed=task.seed & 0xFFFFFFFF, example_id=task.key, timings=timings,
+                                                  denoise=job.render.denoise_settings)
                     meta["seed"] = task.seed
                     meta["view"] = asdict(task)
                     meta["job_fingerprint"] = job_fingerprint
@@ -186,13 +187,6 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
               "passes": dict(timings.seconds)}
     shards.write_json_atomic(record_path(out, shard.name), record)
     return record
-
-
-def _render_threads() -> int:
-    """The CPU threads this worker's renderer was given (executors set it per worker)."""
-    mitsuba()
-    import drjit as dr
-    return max(1, dr.thread_count())
 
 
 def _finish(sampler, camera, seed: int, layers: dict, meta: dict, job: JobSpec, timings: Timings) -> dict[str, bytes]:

@@ -44,11 +44,13 @@ def scans(tmp_path_factory) -> Path:
     return root
 
 
-@pytest.mark.parametrize("resolution", [32, 64])
-def test_verify_passes_on_every_output(scans, tmp_path, resolution):
+@pytest.mark.parametrize("resolution, denoise", [(32, False), (64, False), (64, True)])
+def test_verify_passes_on_every_output(scans, tmp_path, resolution, denoise):
     write_synth_hdri(tmp_path / "hdri" / "sky.exr", seed=0)
     job = load_job(ROOT / "render_jobs" / "ci_tiny.toml")
     job = dataclasses.replace(job, image=dataclasses.replace(job.image, resolution=resolution))
+    if denoise:  # the denoised RGB and the raw one kept beside it (dataprep.denoise)
+        job = dataclasses.replace(job, render=dataclasses.replace(job.render, denoise="oidn", keep_noisy=True))
     summary = run_job(job, scans, tmp_path / "hdri", tmp_path / "out", workers=0, progress=False)
     assert summary.ok, summary.failures
     scan_ids = sorted(p.name for p in scans.iterdir())
@@ -58,6 +60,7 @@ def test_verify_passes_on_every_output(scans, tmp_path, resolution):
     examples = [ex for path in sorted((tmp_path / "out").glob("shard-*.tar")) for ex in read_shard(path)]
     assert sorted({ex.meta["scan"]["id"] for ex in examples}) == scan_ids
     for ex in examples:          # verify's invariants, restated where a slipped ray would break them
+        assert ("rgb_noisy" in ex.layers) == denoise and (ex.meta["render"]["denoise"] is not None) == denoise
         mask = ex.layers["mask"][..., 0] > 0
         assert mask.sum() > 0.05 * resolution ** 2, ex.key
         assert np.allclose(np.linalg.norm(ex.layers["normal_back"][mask], axis=-1), 1.0, atol=2e-3), ex.key

@@ -1,0 +1,144 @@
+"""Denoise the shaded RGB with Intel Open Image Denoise (OIDN), the example's own albedo and normals as its guides.
+
+How the guides are prepared, and why (measured in benchmarks/denoise.py, docs/performance.md
+"Render: denoising the RGB"): OIDN wants auxiliary images filtered like the colour. Our RGB is
+box-filtered over each pixel's area and premultiplied by alpha (the covered fraction,
+dataprep.shade), while the albedo and normal maps hold one ray through the pixel centre. So each
+guide is premultiplied by the RGB's own alpha, and the pixels the surface only grazes (alpha > 0,
+no hit at the centre) take the nearest hit pixel's albedo and normal. OIDN then prefilters the
+guides itself (``cleanAux`` off): on the bundled scans that was closer to the reference than
+telling it they are clean (which also runs a 2.3x slower network at quality "high"), as close as
+albedo and normal AOVs rendered by Mitsuba from extra samples, and it costs no extra rays.
+
+Alpha is never denoised: the output keeps the render's A bit for bit, and RGB is 0 wherever
+A is 0 (premultiplied colour cannot exceed its coverage; OIDN would bleed light into the
+background) and never negative.
+
+Determinism: one OIDN CPU device per thread count, no thread affinity (a render worker shares the
+cores with Mitsuba's own threads). The same inputs, quality and thread count give the same bytes
+(tests/test_denoise.py); on this machine 1 and 2 threads gave the same bytes too (benchmarks/denoise.py
+reports it), which OIDN does not promise across thread counts or CPU instruction sets.
+"""
+from __future__ import annotations
+
+import functools
+import importlib.util
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+DENOISERS = ("none", "oidn")
+QUALITIES = ("high", "balanced", "fast")
+
+
+@dataclass(frozen=True)
+class DenoiseSettings:
+    """How the shaded RGB is denoised (the job's ``[render]`` keys of the same names)."""
+
+    denoise: str = "none"         # "none" or "oidn"
+    quality: str = "high"         # OIDN's filter quality: "high", "balanced" or "fast"
+    keep_noisy: bool = False      # also write the raw RGB as the layer rgb_noisy
+
+    @classmethod
+    def chosen(cls, denoise: str, quality: str, keep_noisy: bool) -> "DenoiseSettings | None":
+        """The settings a job or a view asks for; None for no denoiser."""
+        return None if denoise == "none" else cls(denoise, quality, keep_noisy)
+
+
+def check_available(denoise: str) -> None:
+    """ValueError unless the denoiser ``denoise`` names can run here (checked when a job or a
+    ``dataprep view`` is set up, before anything renders)."""
+    if denoise == "oidn" and importlib.util.find_spec("pyoidn") is None:
+        raise ValueError('denoise = "oidn" needs the pyoidn package (Intel Open Image Denoise), which is not '
+                         "installed: its wheels exist for x86-64 Linux and Windows only, so pyproject.toml "
+                         "installs it there; elsewhere build OIDN's Python binding yourself or use denoise = \"none\"")
+
+
+def oidn_version() -> str:
+    import pyoidn
+    return pyoidn.version.oidn_version
+
+
+@functools.cache  # one committed device (and filter) per thread count, for the life of the process
+def _filter(threads: int):
+    import pyoidn
+
+    device = pyoidn.Device(pyoidn.OIDN_DEVICE_TYPE_CPU)
+    device.set_int("numThreads", int(threads))
+    device.set_bool("setAffinity", False)
+    device.commit()
+    _raise_on_error(device, "device creation")
+    return device, pyoidn.Filter(device, pyoidn.OIDN_FILTER_TYPE_RT)
+
+
+def _raise_on_error(device, what: str) -> None:
+    message = device.get_error()
+    if message:
+        raise RuntimeError(f"OIDN {what} failed: {message}")
+
+
+def guides_from_maps(alpha: np.ndarray, mask: np.ndarray, albedo: np.ndarray,
+                     normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(albedo, normal) guide images (H, W, 3) float32, filtered like the colour (module docstring).
+
+    ``alpha`` (H, W) is the RGB's covered fraction, ``mask`` (H, W) the pixel-centre hit mask,
+    ``albedo`` and ``normal`` (H, W, 3) the pixel-centre front maps (0 where the mask is 0)."""
+    alpha = np.asarray(alpha, np.float32)
+    hit = np.asarray(mask) > 0
+    grazed = (alpha > 0) & ~hit
+    albedo = np.array(albedo, np.float32)
+    normal = np.array(normal, np.float32)
+    if grazed.any() and hit.any():
+        # The nearest hit pixel (Euclidean, ties broken by scipy's fixed scan order).
+        _, (rows, cols) = ndimage.distance_transform_edt(~hit, return_indices=True)
+        albedo[grazed] = albedo[rows[grazed], cols[grazed]]
+        normal[grazed] = normal[rows[grazed], cols[grazed]]
+    coverage = alpha[..., None]
+    return albedo * coverage, normal * coverage
+
+
+def denoise_rgba(rgba: np.ndarray, albedo: np.ndarray, normal: np.ndarray, *, quality: str = "high",
+                 threads: int = 1) -> np.ndarray:
+    """(H, W, 4) premultiplied linear RGBA -> the same with RGB denoised by OIDN's HDR filter.
+
+    ``albedo`` and ``normal`` are the guides of ``guides_from_maps`` (OIDN prefilters them); A is
+    returned unchanged."""
+    import pyoidn
+
+    if quality not in QUALITIES:
+        raise ValueError(f"OIDN quality {quality!r} is not one of {', '.join(QUALITIES)}")
+    rgba = np.asarray(rgba, np.float32)
+    colour = np.ascontiguousarray(rgba[..., :3])
+    if not np.isfinite(colour).all():
+        raise ValueError("the RGB to denoise holds NaN or infinite values")
+    guides = [np.ascontiguousarray(g, np.float32) for g in (albedo, normal)]
+    output = np.empty_like(colour)
+    device, flt = _filter(threads)
+    for name, image in (("color", colour), ("albedo", guides[0]), ("normal", guides[1]), ("output", output)):
+        flt.set_image(name, image, pyoidn.OIDN_FORMAT_FLOAT3)
+    flt.set_bool("hdr", True)
+    flt.set_bool("cleanAux", False)  # OIDN prefilters the guides (module docstring)
+    flt.set_quality(getattr(pyoidn, f"OIDN_QUALITY_{quality.upper()}"))
+    flt.commit()
+    flt.execute()
+    _raise_on_error(device, "denoising")
+    alpha = rgba[..., 3:]
+    denoised = np.where(alpha > 0, np.maximum(output, 0.0), 0.0).astype(np.float32)
+    return np.concatenate([denoised, alpha], axis=-1)
+
+
+def denoise_example(layers: dict, settings: DenoiseSettings, threads: int) -> dict:
+    """Replace ``layers["rgb"]`` by its denoised version (keeping the raw one as ``rgb_noisy`` if
+    asked); returns the metadata block that records what was done."""
+    rgba = layers["rgb"]
+    albedo, normal = guides_from_maps(rgba[..., 3], layers["mask"][..., 0], layers["albedo_front"],
+                                      layers["normal_front"])
+    if settings.keep_noisy:
+        layers["rgb_noisy"] = rgba
+    layers["rgb"] = denoise_rgba(rgba, albedo, normal, quality=settings.quality, threads=threads)
+    return {"denoiser": "oidn", "oidn_version": oidn_version(), "filter": "RT", "hdr": True, "clean_aux": False,
+            "quality": settings.quality, "threads": int(threads),
+            "guides": "front albedo and normals (pixel centre) premultiplied by the RGB's alpha; grazed "
+                      "pixels take the nearest hit's values; prefiltered by OIDN", "alpha": "not denoised",
+            "keep_noisy": settings.keep_noisy}

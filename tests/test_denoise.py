@@ -1,0 +1,177 @@
+"""Denoising the shaded RGB (dataprep.denoise): closer to a converged render, alpha untouched,
+deterministic, recorded in the metadata, and refused where the job makes no sense."""
+import json
+
+import numpy as np
+import pytest
+
+from conftest import coloured_scan, sphere
+from dataprep.denoise import DenoiseSettings, denoise_example, denoise_rgba, guides_from_maps
+from dataprep.exr import read_example
+from dataprep.hdri import load_environment
+from dataprep.jobs import JobError, JobSpec, parse_job
+from dataprep.observe import observe
+from dataprep.scene import bounding_sphere, build_scene
+from dataprep.shade import shade
+from dataprep.synth import write_synth_hdri, write_synth_person
+from dataprep.verify import check_layers
+from dataprep.views import ViewSettings, camera_for, prepare_scan, render_views
+
+RESOLUTION = 96
+
+
+def relmse(x, ref, where):
+    return float(((x[where, :3] - ref[where, :3]) ** 2 / (ref[where, :3] ** 2 + 0.01)).mean())
+
+
+@pytest.fixture(scope="module")
+def sky(tmp_path_factory):
+    return load_environment(write_synth_hdri(tmp_path_factory.mktemp("sky") / "sky.exr", seed=0))
+
+
+def _scene(scan, environment):
+    _, radius = bounding_sphere(scan.vertices)
+    camera = camera_for(radius, 30.0, ViewSettings(resolution=RESOLUTION))
+    rs = build_scene(scan, camera, environment)
+    rs.set_environment(20.0, environment.scale_for(0.0))
+    return rs, camera, observe(rs, camera)
+
+
+@pytest.mark.parametrize("subject", ["textured person", "smooth sphere"])
+def test_denoised_4_spp_is_closer_to_1024_spp_than_raw_inside_and_at_the_silhouette(tmp_path, sky, subject):
+    # The smooth sphere is the case where guides taken as stored (one ray per pixel centre) made
+    # OIDN worse than raw at the silhouette; the textured person is where denoising must keep texture.
+    scan = (prepare_scan(write_synth_person(tmp_path / "person", seed=0)) if subject == "textured person"
+            else coloured_scan(sphere(0.5), 0.6))
+    rs, camera, maps = _scene(scan, sky)
+    reference = shade(rs, camera, 1024, 99)  # 32 x 32 multijitter grid: an independent, converged render
+    raw = shade(rs, camera, 4, 1)
+    guides = guides_from_maps(raw[..., 3], maps["mask"][..., 0], maps["albedo_front"], maps["normal_front"])
+    denoised = denoise_rgba(raw, *guides, threads=2)
+    covered = reference[..., 3] > 0
+    from scipy import ndimage
+    interior = ndimage.binary_erosion(maps["mask"][..., 0] > 0, iterations=2)
+    silhouette = covered & ~interior
+    assert interior.sum() > 300 and silhouette.sum() > 100
+    # Measured at 96 px: person 3.9e-2 -> 1.1e-2 (all), sphere 6.7e-2 -> 6.4e-3.
+    assert relmse(denoised, reference, covered) < 0.5 * relmse(raw, reference, covered)
+    assert relmse(denoised, reference, interior) < 0.5 * relmse(raw, reference, interior)
+    assert relmse(denoised, reference, silhouette) < relmse(raw, reference, silhouette)
+    # Coverage is the render's, bit for bit; premultiplied colour is 0 where nothing is covered.
+    assert np.array_equal(denoised[..., 3], raw[..., 3])
+    assert (denoised[raw[..., 3] == 0, :3] == 0).all() and (denoised[..., :3] >= 0).all()
+
+
+def test_guides_are_premultiplied_by_alpha_and_grazed_pixels_take_the_nearest_hit():
+    # A hand-made 1 x 4 strip: two hit pixels, one grazed pixel (alpha 0.25, centre missed), background.
+    alpha = np.array([[1.0, 0.5, 0.25, 0.0]], np.float32)
+    mask = np.array([[1, 1, 0, 0]], np.float32)
+    albedo = np.array([[[0.2, 0.4, 0.6], [0.8, 0.6, 0.4], [0, 0, 0], [0, 0, 0]]], np.float32)
+    normal = np.array([[[0, 0, -1], [0, 1, 0], [0, 0, 0], [0, 0, 0]]], np.float32)
+    a, n = guides_from_maps(alpha, mask, albedo, normal)
+    np.testing.assert_allclose(a[0], [[0.2, 0.4, 0.6], [0.4, 0.3, 0.2], [0.2, 0.15, 0.1], [0, 0, 0]], atol=1e-7)
+    np.testing.assert_allclose(n[0], [[0, 0, -1], [0, 0.5, 0], [0, 0.25, 0], [0, 0, 0]], atol=1e-7)
+
+
+def test_same_inputs_and_thread_count_give_the_same_bytes(sky):
+    rs, camera, maps = _scene(coloured_scan(sphere(0.5), 0.6), sky)
+    raw = shade(rs, camera, 4, 1)
+    guides = guides_from_maps(raw[..., 3], maps["mask"][..., 0], maps["albedo_front"], maps["normal_front"])
+    for threads in (1, 2):
+        first = denoise_rgba(raw, *guides, threads=threads)
+        assert first.tobytes() == denoise_rgba(raw.copy(), *(g.copy() for g in guides), threads=threads).tobytes()
+
+
+def test_nan_in_the_rgb_is_refused_with_the_reason():
+    rgba = np.zeros((8, 8, 4), np.float32)
+    rgba[3, 3, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        denoise_rgba(rgba, np.zeros((8, 8, 3), np.float32), np.zeros((8, 8, 3), np.float32))
+
+
+def test_views_record_the_denoiser_and_keep_the_noisy_rgb_only_when_asked(tmp_path, sky):
+    scan = prepare_scan(write_synth_person(tmp_path / "person", seed=0))
+    settings = ViewSettings(resolution=48, spp=4, denoise="oidn", keep_noisy=True)
+    render_views(scan, sky, tmp_path / "kept", [0.0], settings, previews=False)
+    render_views(scan, sky, tmp_path / "plain", [0.0], ViewSettings(resolution=48, spp=4, denoise="oidn"), previews=False)
+    render_views(scan, sky, tmp_path / "raw", [0.0], ViewSettings(resolution=48, spp=4), previews=False)
+    meta = json.loads((tmp_path / "kept" / "person_v000.json").read_text())
+    assert meta["render"]["spp"] == 4
+    record = meta["render"]["denoise"]
+    assert record["denoiser"] == "oidn" and record["quality"] == "high" and record["keep_noisy"] is True
+    assert record["oidn_version"].count(".") == 2 and record["threads"] >= 1
+    assert json.loads((tmp_path / "raw" / "person_v000.json").read_text())["render"]["denoise"] is None
+    kept = read_example(tmp_path / "kept" / "person_v000.exr")
+    plain = read_example(tmp_path / "plain" / "person_v000.exr")
+    raw = read_example(tmp_path / "raw" / "person_v000.exr")
+    assert "rgb_noisy" in kept and "rgb_noisy" not in plain and "rgb_noisy" not in raw
+    assert np.array_equal(kept["rgb_noisy"], raw["rgb"])   # the raw layer is the undenoised render
+    assert np.array_equal(kept["rgb"], plain["rgb"])       # keeping it changes nothing else
+    assert not np.array_equal(kept["rgb"][..., :3], raw["rgb"][..., :3])
+    assert check_layers(kept, 48) == [] and check_layers(plain, 48) == []
+    # verify catches a denoiser that changed coverage
+    kept["rgb_noisy"][10, 10, 3] = 0.5 if kept["rgb"][10, 10, 3] != 0.5 else 0.25
+    assert any("rgb_noisy.A differs" in p for p in check_layers(kept, 48))
+
+
+def test_denoise_example_leaves_the_geometry_maps_alone():
+    rng = np.random.default_rng(0)
+    mask = np.zeros((16, 16, 1), np.float32)
+    mask[4:12, 4:12] = 1
+    layers = {"rgb": np.concatenate([rng.uniform(0, 2, (16, 16, 3)) * mask, mask], -1).astype(np.float32),
+              "mask": mask, "albedo_front": (rng.uniform(0, 1, (16, 16, 3)) * mask).astype(np.float32),
+              "normal_front": (np.array([0, 0, -1.0]) * mask).astype(np.float32)}
+    before = {k: v.copy() for k, v in layers.items()}
+    record = denoise_example(layers, DenoiseSettings("oidn"), threads=1)
+    assert record["denoiser"] == "oidn" and "rgb_noisy" not in layers
+    for name in ("mask", "albedo_front", "normal_front"):
+        assert np.array_equal(layers[name], before[name])
+
+
+def test_job_keys_are_checked_and_old_jobs_keep_their_fingerprint():
+    job = parse_job({"render": {"denoise": "oidn", "spp": 16, "keep_noisy": True, "denoise_quality": "fast"}})
+    assert job.render.denoise_settings == DenoiseSettings("oidn", "fast", True)
+    assert parse_job({}).render.denoise_settings is None
+    for render, reason in (({"denoise": "optix"}, "not one of"), ({"keep_noisy": True}, "needs denoise"),
+                           ({"denoise": "oidn", "keep_noisy": 1}, "expected true or false"),
+                           ({"denoise": "oidn", "denoise_quality": "best"}, "not one of")):
+        with pytest.raises(JobError, match=reason) as error:
+            parse_job({"render": render}, "job.toml")
+        assert "job.toml" in str(error.value) and "[render]" in str(error.value)
+    # The default job's fingerprint as computed before the denoise keys existed (commit e98a0f6):
+    # datasets rendered then must still resume.
+    assert JobSpec().fingerprint() == "d25bd195393d72aaff5e0ede16c09e047bdb814f31c7632baa5b5d15949e9a4f"
+    assert parse_job({"render": {"denoise": "oidn"}}).fingerprint() != JobSpec().fingerprint()
+
+
+def test_a_subject_smaller_than_a_pixel_centre_spacing_denoises_without_guides_from_hits():
+    # Coverage but no pixel-centre hit anywhere (a thin limb far away): no nearest hit to copy, so
+    # the guides stay 0 there; the denoiser must still run and keep coverage and background.
+    rgba = np.zeros((16, 16, 4), np.float32)
+    rgba[7:9, 7:9] = [0.3, 0.2, 0.1, 0.25]
+    zeros = np.zeros((16, 16, 3), np.float32)
+    albedo, normal = guides_from_maps(rgba[..., 3], np.zeros((16, 16)), zeros, zeros)
+    assert not albedo.any() and not normal.any()
+    out = denoise_rgba(rgba, albedo, normal, threads=1)
+    assert np.array_equal(out[..., 3], rgba[..., 3]) and (out[rgba[..., 3] == 0, :3] == 0).all()
+    assert np.isfinite(out).all() and (out[..., :3] >= 0).all()
+
+
+def test_a_machine_without_pyoidn_refuses_the_denoiser_before_rendering(monkeypatch, tmp_path, capsys):
+    # pyoidn has wheels for x86-64 Linux and Windows only (pyproject.toml installs it there): on an
+    # ARM cluster the job must fail at load time with the reason, not once per example.
+    import importlib.util
+
+    import dataprep.denoise
+    from dataprep.cli import main
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(dataprep.denoise.importlib.util, "find_spec",
+                        lambda name, *a: None if name == "pyoidn" else real(name, *a))
+    with pytest.raises(JobError, match="pyoidn") as error:
+        parse_job({"render": {"denoise": "oidn"}}, "arm.toml")
+    assert "arm.toml" in str(error.value) and "[render]" in str(error.value)
+    assert parse_job({"render": {"denoise": "none"}}).render.denoise_settings is None  # the default still works
+    scan = write_synth_person(tmp_path / "person", seed=0)
+    assert main(["view", "--scan", str(scan.parent), "--out", str(tmp_path / "out"), "--denoise", "oidn"]) == 2
+    assert "pyoidn" in capsys.readouterr().err and not (tmp_path / "out").exists()
