@@ -36,16 +36,27 @@ def shard_name(index: int) -> str:
     return SHARD_PATTERN.format(index=index)
 
 
+# Point arrays written uncompressed (ZIP_STORED) in the .npz: float32 positions and unit normals,
+# whose mantissas are close to random, so deflate saved only 5-7% of their bytes and took two thirds
+# of the encoding time. Measured on paper_512's points (benchmarks/points_diet.py, 2 cores): all
+# deflated 32 / 29 ms and 693 / 702 kB per example (CesiumMan / synthetic person); these stored
+# and the rest (albedo, labels, kinds: 3-400x smaller deflated) deflated 10 ms and 747 / 747 kB
+# (+8% / +6%), and np.load decodes it in 2.4 ms instead of 6; everything stored 0.9 ms and
+# 1,071 kB (+53%). np.load reads either kind of member.
+NPZ_STORED = frozenset({"surface_xyz", "surface_normal", "near_xyz"})
+
+
 def encode_npz(arrays: dict[str, np.ndarray]) -> bytes:
     """An .npz (np.load reads it) with fixed member timestamps, so equal arrays give equal bytes
-    (np.savez stamps members with the current time)."""
+    (np.savez stamps members with the current time). Members named in ``NPZ_STORED`` are stored,
+    the others deflated: the choice depends on the name only, never on the data."""
     buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+    with zipfile.ZipFile(buffer, "w") as archive:
         for name in sorted(arrays):
             member = io.BytesIO()
             np.lib.format.write_array(member, np.ascontiguousarray(arrays[name]), allow_pickle=False)
             info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_DEFLATED
+            info.compress_type = zipfile.ZIP_STORED if name in NPZ_STORED else zipfile.ZIP_DEFLATED
             info.external_attr = 0o644 << 16
             archive.writestr(info, member.getvalue())
     return buffer.getvalue()
