@@ -138,8 +138,17 @@ def configure(job: dict):
     render.resolution_percentage = 100
     render.film_transparent = True           # background masked out, alpha = coverage, like ours
     cycles.samples = int(job["spp"])
-    cycles.use_adaptive_sampling = False     # every pixel gets exactly spp samples, as ours
-    cycles.use_denoising = False
+    # Without "adaptive_threshold" every pixel gets exactly spp samples, as ours; with it, Cycles
+    # stops sampling a pixel once its noise estimate is below the threshold (spp is the maximum).
+    cycles.use_adaptive_sampling = bool(job.get("adaptive_threshold"))
+    if cycles.use_adaptive_sampling:
+        cycles.adaptive_threshold, cycles.adaptive_min_samples = float(job["adaptive_threshold"]), 0  # 0: Cycles' own
+    # "denoise": Cycles' own OIDN (what BlenderProc turns on), with its albedo and normal passes,
+    # prefiltered (ACCURATE) because they come from the same noisy samples; CPU, quality HIGH.
+    cycles.use_denoising = bool(job.get("denoise"))
+    if cycles.use_denoising:
+        cycles.denoiser, cycles.denoising_input_passes = "OPENIMAGEDENOISE", "RGB_ALBEDO_NORMAL"
+        cycles.denoising_prefilter, cycles.denoising_quality, cycles.denoising_use_gpu = "ACCURATE", "HIGH", False
     cycles.pixel_filter_type, cycles.filter_width = "BOX", 1.0  # ours: box filter, one pixel
     # Defaults that would bias the comparison: clamp indirect at 10, 4 diffuse bounces, light cut-off.
     cycles.sample_clamp_direct = cycles.sample_clamp_indirect = 0.0

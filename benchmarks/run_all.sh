@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Every benchmark of docs/performance.md, one after the other, on an otherwise idle machine:
-#     bash benchmarks/run_all.sh [OUT]          (default OUT = out/bench; ~25 min on 2 cores)
+#     bash benchmarks/run_all.sh [OUT]          (default OUT = out/bench; ~55 min on 2 cores)
 # Each script prints its tables and "measured vs target" lines (also saved to OUT/<name>.txt) and
 # writes its numbers to OUT/<name>.json. Sets up the project first (scripts/setup.sh) and, for
 # the peer comparison, embreex and Blender (scripts/setup_blender.sh, ~1 GB, its own venv).
@@ -28,6 +28,8 @@ run loader
 run training --keep "$OUT/train"
 run denormals
 run watertight
+run points_diet
+run denoise --cache "$OUT/denoise_cache" --figure docs/images/denoise_error_vs_time.png
 run sampling_strategies --checkpoint "$OUT/train/run_2threads/checkpoint.pt" --shards "$OUT/train/dataset" \
     --key synth_person_v000 --steps 100
 echo "== targets"
