@@ -39,7 +39,7 @@ from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # peers.py / render_stages.py beside this file
 
-from dataprep.denoise import denoise_rgba, guides_from_maps, oidn_version  # noqa: E402
+from dataprep.denoise import covered_box, denoise_rgba, guides_from_maps, oidn_filter, oidn_version  # noqa: E402
 from dataprep.example import Lighting, render_example  # noqa: E402
 from dataprep.exr import encode_example, exr_threads  # noqa: E402
 from dataprep.hdri import load_environment  # noqa: E402
@@ -240,6 +240,31 @@ def quality_study(scene: Scene, ref: np.ndarray, masks: dict, seeds: list[int], 
     return rows
 
 
+def region_study(scene: Scene, ref: np.ndarray, masks: dict, seeds: list[int], threads: int) -> dict:
+    """The covered box dataprep filters against OIDN on the whole frame, at QUALITY_SPP: the box's
+    share of the frame, seconds of each, each one's error, and how far the box's output is from
+    the full frame's (relMSE over the covered pixels, the full frame as the reference)."""
+    per, full_s, box_s, apart, fractions = {"full": [], "box": []}, [], [], [], []
+    for seed in seeds:
+        rgba = shade(scene.rs, scene.camera, QUALITY_SPP, seed)
+        rows, cols = covered_box(rgba[..., 3])
+        fractions.append((rows.stop - rows.start) * (cols.stop - cols.start) / rgba[..., 3].size)
+        guides = guides_from_maps(rgba[..., 3], scene.maps["mask"][..., 0], scene.maps["albedo_front"],
+                                  scene.maps["normal_front"])
+        boxed, seconds = timed(denoise_rgba, rgba, *guides, threads=threads)
+        box_s.append(seconds)
+        colour, seconds = timed(oidn_filter, rgba[..., :3], *guides, quality="high", threads=threads)
+        full_s.append(seconds)
+        full = np.concatenate([np.where(rgba[..., 3:] > 0, np.maximum(colour, 0), 0), rgba[..., 3:]], -1)
+        per["full"].append(errors(full, ref, masks))
+        per["box"].append(errors(boxed, ref, masks))
+        apart.append(relmse(boxed, full, masks["covered"]))
+    return {"spp": QUALITY_SPP, "box_fraction": float(np.mean(fractions)),
+            "full_s": statistics.median(full_s), "box_s": statistics.median(box_s),
+            "relmse_mask_full": mean_errors(per["full"])["relmse_mask"],
+            "relmse_mask_box": mean_errors(per["box"])["relmse_mask"], "relmse_box_vs_full": float(np.mean(apart))}
+
+
 def determinism(scene: Scene) -> dict:
     """Same inputs -> same bytes, per thread count; and whether 1 and 2 threads agree."""
     rgba = shade(scene.rs, scene.camera, 4, 1)
@@ -410,11 +435,13 @@ def main() -> None:
             ref = reference(scene, args.reference_spp, args.cache)
             masks = regions(ref, scene.maps["mask"][..., 0])
             rows = sweep(scene, ref, masks, seeds, threads)
+            region = region_study(scene, ref, masks, seeds, threads)
             baseline = next(r for r in rows if r["method"] == "raw" and r["spp"] == BASELINE_SPP)
             match = matching_spp(rows, baseline["relmse_mask"])
             result = {"scene": scene.name, "geometry_s": scene.geometry_s, "encode_s": scene.encode_s, "sweep": rows,
                       "baseline_relmse": baseline["relmse_mask"], "baseline_rgb_s": baseline["rgb_s"],
-                      "match": match, "rgb_speedup_at_match": baseline["rgb_s"] / match["image_s"] if match else None}
+                      "match": match, "rgb_speedup_at_match": baseline["rgb_s"] / match["image_s"] if match else None,
+                      "region": region}
             if k == 0:
                 result["guides"] = guide_study(scene, ref, masks, seeds)
                 result["quality"] = quality_study(scene, ref, masks, seeds, threads)
@@ -425,6 +452,10 @@ def main() -> None:
             print(f"{scene.name}: raw {BASELINE_SPP} spp relMSE {baseline['relmse_mask']:.2e}; denoised output matches it at "
                   + (f"{match['spp']} spp: {match['image_s']:.3f} s vs {baseline['rgb_s']:.3f} s of RGB "
                      f"({result['rgb_speedup_at_match']:.2f}x)" if match else "no spp of the sweep"), flush=True)
+            print(f"{scene.name}: OIDN on the covered box ({100 * region['box_fraction']:.0f}% of the frame) "
+                  f"{region['box_s']:.3f} s, on the whole frame {region['full_s']:.3f} s; relMSE inside the mask "
+                  f"{region['relmse_mask_box']:.3e} vs {region['relmse_mask_full']:.3e}; box vs frame "
+                  f"{region['relmse_box_vs_full']:.1e}", flush=True)
         first = report["scenes"][0]
         for name in ("guides", "quality"):
             keys = ["spp", "guides", "relmse_mask", "relmse_covered", "relmse_interior", "relmse_silhouette", "psnr", "ssim",

@@ -10,6 +10,9 @@ guides itself (``cleanAux`` off): on the bundled scans that was closer to the re
 telling it they are clean (which also runs a 2.3x slower network at quality "high"), as close as
 albedo and normal AOVs rendered by Mitsuba from extra samples, and it costs no extra rays.
 
+OIDN filters only the box around the covered pixels, plus a margin, on a fixed grid of the frame
+(``covered_box``): outside it the colour and the guides are 0, and so is the output.
+
 Alpha is never denoised: the output keeps the render's A bit for bit, and RGB is 0 wherever
 A is 0 (premultiplied colour cannot exceed its coverage; OIDN would bleed light into the
 background) and never negative.
@@ -98,24 +101,63 @@ def guides_from_maps(alpha: np.ndarray, mask: np.ndarray, albedo: np.ndarray,
     return albedo * coverage, normal * coverage
 
 
+# OIDN's cost grows with the pixels it filters, and outside the covered region its inputs and our
+# output are all 0, so it filters only the covered box, widened by CROP_MARGIN px and snapped
+# outward to a CROP_GRID-px grid of the frame. The grid matters: OIDN's network pools by 2 several
+# times, and a box off the grid shifts the pooling (measured at 24 spp, 512x512, on the bundled
+# scans: off the grid the output moved by 1e-3 relMSE from the full frame's, on it by 3e-6 at this
+# margin, 0.05% of its error against a 4096-spp reference). The box took 41-72% of a frame and
+# cut the filter's time in about that ratio (benchmarks/denoise.py, docs/performance.md).
+CROP_MARGIN = 16
+CROP_GRID = 16
+
+
+def covered_box(alpha: np.ndarray) -> tuple[slice, slice] | None:
+    """The (rows, columns) OIDN filters: pixels with ``alpha`` > 0, widened and snapped as above;
+    None where nothing is covered."""
+    rows = np.flatnonzero((alpha > 0).any(axis=1))
+    if not len(rows):
+        return None
+    cols = np.flatnonzero((alpha > 0).any(axis=0))
+    h, w = alpha.shape
+
+    def span(first: int, last: int, size: int) -> slice:
+        start = max(first - CROP_MARGIN, 0) // CROP_GRID * CROP_GRID
+        stop = -(-(last + 1 + CROP_MARGIN) // CROP_GRID) * CROP_GRID
+        return slice(start, min(stop, size))
+
+    return span(rows[0], rows[-1], h), span(cols[0], cols[-1], w)
+
+
 def denoise_rgba(rgba: np.ndarray, albedo: np.ndarray, normal: np.ndarray, *, quality: str = "high",
                  threads: int = 1) -> np.ndarray:
     """(H, W, 4) premultiplied linear RGBA -> the same with RGB denoised by OIDN's HDR filter.
 
     ``albedo`` and ``normal`` are the guides of ``guides_from_maps`` (OIDN prefilters them); A is
-    returned unchanged."""
-    import pyoidn
-
+    returned unchanged. Only ``covered_box`` is filtered; the RGB is 0 outside it."""
     if quality not in QUALITIES:
         raise ValueError(f"OIDN quality {quality!r} is not one of {', '.join(QUALITIES)}")
     rgba = np.asarray(rgba, np.float32)
-    colour = np.ascontiguousarray(rgba[..., :3])
-    if not np.isfinite(colour).all():
+    if not np.isfinite(rgba[..., :3]).all():
         raise ValueError("the RGB to denoise holds NaN or infinite values")
-    guides = [np.ascontiguousarray(g, np.float32) for g in (albedo, normal)]
-    output = np.empty_like(colour)
+    alpha = rgba[..., 3:]
+    output = np.zeros(rgba.shape[:2] + (3,), np.float32)
+    box = covered_box(alpha[..., 0])
+    if box is not None:
+        output[box] = oidn_filter(rgba[box][..., :3], albedo[box], normal[box], quality=quality, threads=threads)
+    denoised = np.where(alpha > 0, np.maximum(output, 0.0), 0.0).astype(np.float32)
+    return np.concatenate([denoised, alpha], axis=-1)
+
+
+def oidn_filter(colour: np.ndarray, albedo: np.ndarray, normal: np.ndarray, *, quality: str,
+                threads: int) -> np.ndarray:
+    """OIDN's HDR filter on whole images (H, W, 3): linear colour, guides prefiltered by OIDN."""
+    import pyoidn
+
+    images = [np.ascontiguousarray(image, np.float32) for image in (colour, albedo, normal)]
+    output = np.empty_like(images[0])
     device, flt = _filter(threads)
-    for name, image in (("color", colour), ("albedo", guides[0]), ("normal", guides[1]), ("output", output)):
+    for name, image in zip(("color", "albedo", "normal", "output"), images + [output]):
         flt.set_image(name, image, pyoidn.OIDN_FORMAT_FLOAT3)
     flt.set_bool("hdr", True)
     flt.set_bool("cleanAux", False)  # OIDN prefilters the guides (module docstring)
@@ -123,9 +165,7 @@ def denoise_rgba(rgba: np.ndarray, albedo: np.ndarray, normal: np.ndarray, *, qu
     flt.commit()
     flt.execute()
     _raise_on_error(device, "denoising")
-    alpha = rgba[..., 3:]
-    denoised = np.where(alpha > 0, np.maximum(output, 0.0), 0.0).astype(np.float32)
-    return np.concatenate([denoised, alpha], axis=-1)
+    return output
 
 
 def denoise_example(layers: dict, settings: DenoiseSettings, threads: int) -> dict:
@@ -141,4 +181,5 @@ def denoise_example(layers: dict, settings: DenoiseSettings, threads: int) -> di
             "quality": settings.quality, "threads": int(threads),
             "guides": "front albedo and normals (pixel centre) premultiplied by the RGB's alpha; grazed "
                       "pixels take the nearest hit's values; prefiltered by OIDN", "alpha": "not denoised",
+            "region": f"the covered box + {CROP_MARGIN} px, on a {CROP_GRID}-px grid; 0 outside",
             "keep_noisy": settings.keep_noisy}

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from conftest import coloured_scan, sphere
-from dataprep.denoise import DenoiseSettings, denoise_example, denoise_rgba, guides_from_maps
+from dataprep.denoise import (CROP_GRID, CROP_MARGIN, DenoiseSettings, covered_box, denoise_example, denoise_rgba,
+                              guides_from_maps, oidn_filter)
 from dataprep.exr import read_example
 from dataprep.hdri import load_environment
 from dataprep.jobs import JobError, JobSpec, parse_job
@@ -82,6 +83,49 @@ def test_same_inputs_and_thread_count_give_the_same_bytes(sky):
         assert first.tobytes() == denoise_rgba(raw.copy(), *(g.copy() for g in guides), threads=threads).tobytes()
 
 
+def test_covered_box_is_the_covered_pixels_widened_by_the_margin_and_snapped_to_the_grid():
+    assert (CROP_MARGIN, CROP_GRID) == (16, 16)  # the numbers below are worked out for these
+    alpha = np.zeros((200, 120), np.float32)
+    alpha[40, 50] = 0.1     # the covered pixels span rows 40-150 and columns 50-108
+    alpha[150, 108] = 1.0
+    # rows: 40 - 16 = 24 -> down to 16; 150 + 1 + 16 = 167 -> up to 176; columns: 34 -> 32; 125 -> 128, clipped to 120
+    assert covered_box(alpha) == (slice(16, 176), slice(32, 120))
+    alpha[:] = 0
+    alpha[3, 3] = 0.5       # near the corner the box stops at the frame
+    assert covered_box(alpha) == (slice(0, 32), slice(0, 32))
+    assert covered_box(np.zeros((8, 8), np.float32)) is None
+
+
+def test_the_denoised_box_matches_oidn_on_the_whole_frame_and_ignores_extra_background(sky):
+    rs, camera, maps = _scene(coloured_scan(sphere(0.5), 0.6), sky)
+    raw = shade(rs, camera, 4, 1)
+    reference = np.pad(shade(rs, camera, 1024, 99), ((48, 48), (48, 48), (0, 0)))
+    guides = guides_from_maps(raw[..., 3], maps["mask"][..., 0], maps["albedo_front"], maps["normal_front"])
+
+    def framed(pixels: int):  # the render with `pixels` of empty frame added on every side
+        pad = ((pixels, pixels), (pixels, pixels), (0, 0))
+        return np.pad(raw, pad), *(np.pad(g, pad) for g in guides)
+
+    rgba, albedo, normal = framed(48)  # the sphere fills the 96 px render; here it takes 44% of the frame
+    rows, cols = covered_box(rgba[..., 3])
+    assert (rows.stop - rows.start) * (cols.stop - cols.start) < 0.5 * rgba[..., 3].size
+    boxed = denoise_rgba(rgba, albedo, normal, threads=1)
+    whole = np.where(rgba[..., 3:] > 0, np.maximum(oidn_filter(rgba[..., :3], albedo, normal, quality="high", threads=1), 0), 0)
+    covered = rgba[..., 3] > 0
+    # The box moves the output by a small fraction of its error against a converged render
+    # (measured here 6.0e-5 against 2.7e-3; at 512 px 3e-6 against 6e-3, docs/performance.md).
+    assert 0 < relmse(boxed, whole, covered) < 0.05 * relmse(whole, reference, covered)
+    assert relmse(boxed, reference, covered) < 1.05 * relmse(whole, reference, covered)
+    # 64 px more (a whole number of grid cells): the box holds the same pixels at the same grid
+    # phase, so the output is the same bytes and the added frame stays 0.
+    wider = denoise_rgba(*framed(48 + 64), threads=1)
+    assert wider[64:-64, 64:-64].tobytes() == boxed.tobytes()
+    assert not wider[:64].any() and not wider[:, :64].any()
+    # Nothing covered: nothing to filter, an all-zero RGB.
+    empty = np.zeros((32, 32, 4), np.float32)
+    assert not denoise_rgba(empty, empty[..., :3], empty[..., :3]).any()
+
+
 def test_nan_in_the_rgb_is_refused_with_the_reason():
     rgba = np.zeros((8, 8, 4), np.float32)
     rgba[3, 3, 0] = np.nan
@@ -99,7 +143,7 @@ def test_views_record_the_denoiser_and_keep_the_noisy_rgb_only_when_asked(tmp_pa
     assert meta["render"]["spp"] == 4
     record = meta["render"]["denoise"]
     assert record["denoiser"] == "oidn" and record["quality"] == "high" and record["keep_noisy"] is True
-    assert record["oidn_version"].count(".") == 2 and record["threads"] >= 1
+    assert record["oidn_version"].count(".") == 2 and record["threads"] >= 1 and "covered box" in record["region"]
     assert json.loads((tmp_path / "raw" / "person_v000.json").read_text())["render"]["denoise"] is None
     kept = read_example(tmp_path / "kept" / "person_v000.exr")
     plain = read_example(tmp_path / "plain" / "person_v000.exr")
