@@ -12,8 +12,10 @@ both bundled HDRIs, one camera at yaw 30 degrees. For each scene:
   interior (2 px inside the mask) and in the silhouette band (covered, not interior); PSNR / SSIM of the model's
   conditioning image (model.normalise.tone_map, [-1, 1], data range 2) over the same pixels; seconds
   of the RGB, of the denoiser, and per example (RGB + denoiser + geometry maps and mask);
+- the region study (OIDN on the covered box dataprep filters against the whole frame: seconds,
+  error, and the distance between the two outputs), on every scene;
 - the guide study (how the guide images are prepared, docs/performance.md), and the OIDN quality
-  levels, at a few spp.
+  levels, at a few spp (first scene).
 Then: the spp at which denoised output matches raw 64 spp's error, the speed-up there; Cycles
 (benchmarks/cycles_render.py, .venv-blender) with its own OIDN and adaptive sampling at equal error
 on the first scene, against its own reference; and dataprep's whole shard pipeline (render_stages)
