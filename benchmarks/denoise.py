@@ -1,6 +1,6 @@
 """Error against a high-spp reference vs seconds per example: raw path tracing, our OIDN denoising, and Cycles.
 
-    .venv/bin/python benchmarks/denoise.py                       # 2 scans x 2 HDRIs, 512x512, reference 4096 spp (~25 min)
+    .venv/bin/python benchmarks/denoise.py                       # 2 scans x 2 HDRIs, 512x512, reference 4096 spp (~15 min)
     .venv/bin/python benchmarks/denoise.py --resolution 128 --reference-spp 1024 --scenes 1 --no-cycles --no-pipeline
     .venv/bin/python benchmarks/denoise.py --json out/bench/denoise.json --figure docs/images/denoise_error_vs_time.png
 
@@ -41,7 +41,8 @@ from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # peers.py / render_stages.py beside this file
 
-from dataprep.denoise import covered_box, denoise_rgba, guides_from_maps, oidn_filter, oidn_version  # noqa: E402
+from dataprep.denoise import (covered_box, covered_colour, denoise_rgba, guides_from_maps, oidn_filter,  # noqa: E402
+                              oidn_version)
 from dataprep.example import Lighting, render_example  # noqa: E402
 from dataprep.exr import encode_example, exr_threads  # noqa: E402
 from dataprep.hdri import load_environment  # noqa: E402
@@ -182,7 +183,7 @@ def guide_study(scene: Scene, ref: np.ndarray, masks: dict, seeds: list[int]) ->
             def oidn(albedo=None, normal=None, clean=False):  # pyoidn's one call, then the alpha/background rule
                 aux = [None if g is None else np.ascontiguousarray(g, np.float32) for g in (albedo, normal)]
                 out = pyoidn.denoise(np.ascontiguousarray(rgba[..., :3]), *aux, hdr=True, clean_aux=clean)
-                return np.concatenate([np.where(rgba[..., 3:] > 0, np.maximum(out, 0), 0), rgba[..., 3:]], -1)
+                return np.concatenate([covered_colour(out, rgba[..., 3:]), rgba[..., 3:]], -1)
 
             variants = {
                 "raw (no denoiser)": rgba,
@@ -257,7 +258,7 @@ def region_study(scene: Scene, ref: np.ndarray, masks: dict, seeds: list[int], t
         box_s.append(seconds)
         colour, seconds = timed(oidn_filter, rgba[..., :3], *guides, quality="high", threads=threads)
         full_s.append(seconds)
-        full = np.concatenate([np.where(rgba[..., 3:] > 0, np.maximum(colour, 0), 0), rgba[..., 3:]], -1)
+        full = np.concatenate([covered_colour(colour, rgba[..., 3:]), rgba[..., 3:]], -1)
         per["full"].append(errors(full, ref, masks))
         per["box"].append(errors(boxed, ref, masks))
         apart.append(relmse(boxed, full, masks["covered"]))

@@ -24,7 +24,7 @@ from .exr import ExrError
 from .shards import ShardError
 from .jobs import JobError
 from .variant import VariantError
-from .denoise import DENOISERS, QUALITIES, check_available
+from .denoise import DENOISERS, QUALITIES, DenoiseSettings, check_available, check_request
 from .views import ViewSettings, render_scan_file
 
 
@@ -56,7 +56,8 @@ def _add_view_settings(p: argparse.ArgumentParser) -> None:
                    help="Mitsuba sampler of the shaded RGB (multijitter needs a full grid of samples: docs/jobs.md)")
     p.add_argument("--denoise", choices=DENOISERS, default=d.denoise,
                    help="denoise the shaded RGB with Open Image Denoise, the front albedo and normals as guides")
-    p.add_argument("--denoise-quality", choices=QUALITIES, default=d.denoise_quality, help="OIDN filter quality")
+    p.add_argument("--denoise-quality", choices=QUALITIES, default=None,
+                   help=f"with --denoise oidn: OIDN filter quality (default {DenoiseSettings.quality})")
     p.add_argument("--keep-noisy", action="store_true", help="with --denoise oidn: also write the raw RGB (layer rgb_noisy)")
     p.add_argument("--seed", type=int, default=d.seed, help="base seed; view k uses seed + k")
     p.add_argument("--max-faces", type=_positive_int, default=None, help="decimate the scan to this many faces")
@@ -64,12 +65,14 @@ def _add_view_settings(p: argparse.ArgumentParser) -> None:
 
 
 def _settings(args) -> ViewSettings:
-    if args.keep_noisy and args.denoise == "none":
-        raise ValueError("--keep-noisy needs --denoise oidn (without a denoiser the RGB is the raw one)")
+    if args.denoise == "none" and args.denoise_quality is not None:
+        raise ValueError("--denoise-quality needs --denoise oidn")
+    quality = args.denoise_quality or DenoiseSettings.quality
+    check_request(args.denoise, quality, args.keep_noisy, args.resolution)
     check_available(args.denoise)
     return ViewSettings(resolution=args.resolution, camera=args.camera, fov_deg=args.fov,
                         pitch_deg=args.pitch, spp=args.spp, sampler=args.sampler, seed=args.seed,
-                        max_faces=args.max_faces, denoise=args.denoise, denoise_quality=args.denoise_quality,
+                        max_faces=args.max_faces, denoise=args.denoise, denoise_quality=quality,
                         keep_noisy=args.keep_noisy)
 
 

@@ -35,9 +35,16 @@ DENOISERS = ("none", "oidn")
 QUALITIES = ("high", "balanced", "fast")
 
 
+# Below this image size OIDN has too little context to trust: on a flat, noise-free, fully
+# covered image (colour 0.5, albedo 0.5) its output away from the frame's border was 0.498-0.502 at
+# 32 px, 0.495-0.510 at 16, 0.477-0.537 at 8, 0.37-0.67 at 3 and 0.03 at 1 px (OIDN 2.5.1).
+MIN_RESOLUTION = 32
+
+
 @dataclass(frozen=True)
 class DenoiseSettings:
-    """How the shaded RGB is denoised (the job's ``[render]`` keys of the same names)."""
+    """How the shaded RGB is denoised (the job's ``[render]`` keys of the same names; their
+    defaults are these)."""
 
     denoise: str = "none"         # "none" or "oidn"
     quality: str = "high"         # OIDN's filter quality: "high", "balanced" or "fast"
@@ -49,12 +56,26 @@ class DenoiseSettings:
         return None if denoise == "none" else cls(denoise, quality, keep_noisy)
 
 
+def check_request(denoise: str, quality: str, keep_noisy: bool, resolution: int | None = None) -> None:
+    """ValueError for settings that contradict each other (a job's ``[render]`` keys, or the
+    flags of ``dataprep view``): without a denoiser there is no raw RGB to keep and no quality to
+    choose; with one, the image must be at least ``MIN_RESOLUTION`` pixels."""
+    if denoise == "none":
+        if keep_noisy:
+            raise ValueError('keep_noisy (--keep-noisy) needs denoise = "oidn" (without a denoiser the RGB is the raw one)')
+        if quality != DenoiseSettings.quality:
+            raise ValueError(f'denoise_quality = "{quality}" (--denoise-quality) needs denoise = "oidn"')
+    elif resolution is not None and resolution < MIN_RESOLUTION:
+        raise ValueError(f'denoise = "{denoise}" needs images of at least {MIN_RESOLUTION} px (OIDN has too little '
+                         f"context below that), got {resolution}")
+
+
 def check_available(denoise: str) -> None:
     """ValueError unless the denoiser ``denoise`` names can run here (checked when a job or a
-    ``dataprep view`` is set up, before anything renders)."""
+    ``dataprep view`` starts, before anything renders)."""
     if denoise == "oidn" and importlib.util.find_spec("pyoidn") is None:
-        raise ValueError('denoise = "oidn" needs the pyoidn package (Intel Open Image Denoise), which is not '
-                         "installed: its wheels exist for x86-64 Linux and Windows only, so pyproject.toml "
+        raise ValueError('[render] denoise = "oidn" needs the pyoidn package (Intel Open Image Denoise), which is not '
+                         "installed: its wheels exist for x86-64 only (Linux, Windows, Intel macOS), so pyproject.toml "
                          "installs it there; elsewhere build OIDN's Python binding yourself or use denoise = \"none\"")
 
 
@@ -138,15 +159,21 @@ def denoise_rgba(rgba: np.ndarray, albedo: np.ndarray, normal: np.ndarray, *, qu
     if quality not in QUALITIES:
         raise ValueError(f"OIDN quality {quality!r} is not one of {', '.join(QUALITIES)}")
     rgba = np.asarray(rgba, np.float32)
-    if not np.isfinite(rgba[..., :3]).all():
-        raise ValueError("the RGB to denoise holds NaN or infinite values")
+    for name, image in (("RGBA", rgba), ("albedo guide", albedo), ("normal guide", normal)):
+        if not np.isfinite(image).all():
+            raise ValueError(f"the {name} to denoise holds NaN or infinite values")
     alpha = rgba[..., 3:]
     output = np.zeros(rgba.shape[:2] + (3,), np.float32)
     box = covered_box(alpha[..., 0])
     if box is not None:
         output[box] = oidn_filter(rgba[box][..., :3], albedo[box], normal[box], quality=quality, threads=threads)
-    denoised = np.where(alpha > 0, np.maximum(output, 0.0), 0.0).astype(np.float32)
-    return np.concatenate([denoised, alpha], axis=-1)
+    return np.concatenate([covered_colour(output, alpha), alpha], axis=-1)
+
+
+def covered_colour(colour: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """A denoiser's colour (H, W, 3) made a valid premultiplied RGB for coverage ``alpha``
+    (H, W, 1): 0 where nothing is covered, never negative."""
+    return np.where(alpha > 0, np.maximum(colour, 0.0), 0.0).astype(np.float32)
 
 
 def oidn_filter(colour: np.ndarray, albedo: np.ndarray, normal: np.ndarray, *, quality: str,
@@ -168,16 +195,22 @@ def oidn_filter(colour: np.ndarray, albedo: np.ndarray, normal: np.ndarray, *, q
     return output
 
 
-def denoise_example(layers: dict, settings: DenoiseSettings, threads: int) -> dict:
+def denoise_example(layers: dict, settings: DenoiseSettings, threads: int, example_id: str = "the example") -> dict:
     """Replace ``layers["rgb"]`` by its denoised version (keeping the raw one as ``rgb_noisy`` if
     asked); returns the metadata block that records what was done."""
+    if settings.denoise != "oidn":
+        raise ValueError(f"denoiser {settings.denoise!r} is not one of {', '.join(DENOISERS[1:])}")
     rgba = layers["rgb"]
     albedo, normal = guides_from_maps(rgba[..., 3], layers["mask"][..., 0], layers["albedo_front"],
                                       layers["normal_front"])
+    try:
+        denoised = denoise_rgba(rgba, albedo, normal, quality=settings.quality, threads=threads)
+    except ValueError as error:
+        raise ValueError(f"{example_id}: {error}") from error
     if settings.keep_noisy:
         layers["rgb_noisy"] = rgba
-    layers["rgb"] = denoise_rgba(rgba, albedo, normal, quality=settings.quality, threads=threads)
-    return {"denoiser": "oidn", "oidn_version": oidn_version(), "filter": "RT", "hdr": True, "clean_aux": False,
+    layers["rgb"] = denoised
+    return {"denoiser": settings.denoise, "oidn_version": oidn_version(), "filter": "RT", "hdr": True, "clean_aux": False,
             "quality": settings.quality, "threads": int(threads),
             "guides": "front albedo and normals (pixel centre) premultiplied by the RGB's alpha; grazed "
                       "pixels take the nearest hit's values; prefiltered by OIDN", "alpha": "not denoised",

@@ -65,7 +65,7 @@ def render_example(rs: RenderScene, scan: Scan, environment: Environment | None,
     denoised = None
     if denoise is not None:
         # On the renderer's own threads: the denoiser runs between two path-traced images.
-        denoised = timings.measure("denoise", denoise_example, layers, denoise, render_threads())
+        denoised = timings.measure("denoise", denoise_example, layers, denoise, render_threads(), example_id)
     meta = {
         "schema_version": schema.SCHEMA_VERSION,
         "example_id": example_id,

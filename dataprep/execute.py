@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from . import manifest as manifests
 from .example import software_versions
+from .denoise import check_available
 from .hdri import hdri_id
 from .inputs import (HDRI_CHECKS, HdriCheck, Skipped, changed_inputs, check_hdris, hdri_failure, hdri_inventory,
                      scan_inventory, write_hdri_checks)
@@ -136,6 +137,10 @@ def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *
     out = Path(out)
     from .variant import mitsuba
     mitsuba()  # an unusable variant is refused here, before any shard is planned or recorded
+    try:
+        check_available(job.render.denoise)  # likewise a denoiser this machine does not have
+    except ValueError as error:
+        raise RenderError(str(error)) from error
     sources_found, skipped = scan_inventory(scans_root)
     checks = []
     if hdri_root:

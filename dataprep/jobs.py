@@ -15,7 +15,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .denoise import DENOISERS, QUALITIES, DenoiseSettings, check_available
+from .denoise import DENOISERS, QUALITIES, DenoiseSettings, check_request
 from .points import PointSettings
 from .schema import LOSSLESS_COMPRESSIONS
 from .shade import DEFAULT_SAMPLER, SAMPLERS, check_sampler
@@ -50,15 +50,13 @@ class RenderSpec:
     spp: int = 64                    # samples per pixel of the shaded RGB (a full grid with multijitter)
     max_depth: int = 8               # path length limit of the path tracer
     sampler: str = DEFAULT_SAMPLER   # "multijitter" (stratified) or "independent" (dataprep.shade)
-    denoise: str = "none"            # "oidn": Open Image Denoise on the RGB, guided by the maps (dataprep.denoise)
-    denoise_quality: str = "high"    # OIDN filter quality: "high", "balanced" or "fast"
-    keep_noisy: bool = False         # with denoise: also keep the raw RGB as the layer rgb_noisy
+    denoise: str = DenoiseSettings.denoise           # "oidn": Open Image Denoise on the RGB, guided by the maps
+    denoise_quality: str = DenoiseSettings.quality   # OIDN filter quality: "high", "balanced" or "fast"
+    keep_noisy: bool = DenoiseSettings.keep_noisy    # with denoise: also keep the raw RGB as the layer rgb_noisy
 
     def validate(self) -> "RenderSpec":
         check_sampler(self.sampler, self.spp)
-        if self.keep_noisy and self.denoise == "none":
-            raise ValueError("keep_noisy = true needs denoise = \"oidn\" (without a denoiser the RGB is the raw one)")
-        check_available(self.denoise)
+        check_request(self.denoise, self.denoise_quality, self.keep_noisy)
         return self
 
     @property
@@ -108,8 +106,12 @@ class JobSpec:
     def fingerprint(self) -> str:
         """sha256 of the canonical JSON of every field (defaults included), except the keys added
         after datasets existed (ADDED_LATER) while they hold their defaults: such a job renders
-        the same images, maps and points today as before the keys existed (its metadata only gains
-        ``render.denoise: null``), so its datasets keep their fingerprint and still resume."""
+        the same images and maps today as before the keys existed (its metadata only gains
+        ``render.denoise: null``), so its datasets keep their fingerprint and still resume. Its
+        point arrays are equal too, except that an inside label whose winding number lies near
+        0.5 (near a hole) is now decided at a finer accuracy (``points.WINDING_RECHECK_*``), and
+        the npz stores some members uncompressed (``shards.NPZ_STORED``; np.load reads either):
+        shards written before and after mix safely in one dataset."""
         fields = self.to_dict()
         for (section, key), default in ADDED_LATER.items():
             if fields[section][key] == default:
@@ -118,7 +120,8 @@ class JobSpec:
 
 
 # (section, key) -> its default; see JobSpec.fingerprint.
-ADDED_LATER = {("render", "denoise"): "none", ("render", "denoise_quality"): "high", ("render", "keep_noisy"): False}
+ADDED_LATER = {("render", "denoise"): DenoiseSettings.denoise, ("render", "denoise_quality"): DenoiseSettings.quality,
+               ("render", "keep_noisy"): DenoiseSettings.keep_noisy}
 
 
 CHOICES = {
@@ -217,6 +220,10 @@ def parse_job(data: dict, path: Path | str = "<job>") -> JobSpec:
         raise JobError(path, "[camera] fov_deg", f"needs 0 < min <= max < 180, got {list(job.camera.fov_deg)}")
     if abs(job.camera.pitch_deg) + job.camera.pitch_jitter_deg >= 90:
         raise JobError(path, "[camera] pitch_deg", "pitch plus its jitter must stay within (-90, 90)")
+    try:
+        check_request(job.render.denoise, job.render.denoise_quality, job.render.keep_noisy, job.image.resolution)
+    except ValueError as error:
+        raise JobError(path, "[image] resolution", str(error)) from error
     return job
 
 

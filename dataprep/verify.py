@@ -22,7 +22,8 @@ Problems (``report.ok`` is False):
 - an example that does not decode, lacks a schema layer, has the wrong resolution (the job's
   ``image.resolution``), wrong ``schema_version``/``example_id``/camera size/job fingerprint in
   its JSON, wrong or missing point arrays, or any value outside docs/format.md (see
-  :func:`check_layers` and :func:`check_points`).
+  :func:`check_layers` and :func:`check_points`); a raw ``rgb_noisy`` layer or a
+  ``render.denoise`` record where the manifest's job does not ask for one, or none where it does;
 
 Warnings (``report.warnings``; ``report.ok`` stays True): hidden ``.<name>.<pid>.partial``
 files (what an interrupted writer leaves; they never carry a final name, so no reader takes
@@ -115,20 +116,22 @@ def check_layers(layers: dict[str, np.ndarray], resolution: int | None = None) -
         bad = bg & (layers[layer.name] != layer.background).any(axis=-1)
         if bad.any():
             problems.append(f"{layer.name} is not background ({layer.background:g}) where mask = 0 at {_first(bad)}")
-    rgb, alpha = layers["rgb"][..., :3], layers["rgb"][..., 3]
+    alpha = layers["rgb"][..., 3]
     bad = (alpha < 0) | (alpha > 1)
     if bad.any():
         problems.append(f"rgb.A is outside [0, 1] at {_first(bad)} (value {alpha[bad][0]:g})")
-    bad = (rgb < 0).any(axis=-1)
-    if bad.any():
-        problems.append(f"rgb is negative at {_first(bad)}")
-    bad = (alpha == 0) & (rgb != 0).any(axis=-1)
-    if bad.any():
-        problems.append(f"rgb is not premultiplied: non-zero where rgb.A = 0 at {_first(bad)}")
     if "rgb_noisy" in layers:  # the raw RGB beside a denoised one: the denoiser never touches coverage
         bad = layers["rgb_noisy"][..., 3] != alpha
         if bad.any():
             problems.append(f"rgb_noisy.A differs from rgb.A at {_first(bad)}")
+    for name in ("rgb", "rgb_noisy") if "rgb_noisy" in layers else ("rgb",):
+        colour = layers[name][..., :3]
+        bad = (colour < 0).any(axis=-1)
+        if bad.any():
+            problems.append(f"{name} is negative at {_first(bad)}")
+        bad = (alpha == 0) & (colour != 0).any(axis=-1)
+        if bad.any():
+            problems.append(f"{name} is not premultiplied: non-zero where rgb.A = 0 at {_first(bad)}")
     return problems
 
 
@@ -233,6 +236,11 @@ class _Context:
         self.resolution = resolution if isinstance(resolution, int) else None
         points = job.get("points")
         self.points = points if isinstance(points, dict) else None
+        # What the job's [render] says about denoising (None where the manifest does not say).
+        render = job.get("render") if isinstance(job.get("render"), dict) else {}
+        denoise = render.get("denoise", "none" if render else None)
+        self.denoised = None if denoise is None else denoise != "none"
+        self.keep_noisy = None if denoise is None else self.denoised and render.get("keep_noisy") is True
         fingerprint = manifest.get("job_fingerprint") if isinstance(manifest, dict) else None
         self.fingerprint = fingerprint if isinstance(fingerprint, str) else None
         self.seen: dict[str, str] = {}  # example key -> shard name
@@ -255,6 +263,9 @@ def _check_example(ctx: _Context, name: str, key: str, members: dict[str, bytes]
             report.problems.append(f"{where}: {error}")
         else:
             report.problems.extend(f"{where}: {p}" for p in check_layers(layers, ctx.resolution))
+            if ctx.keep_noisy is not None and ("rgb_noisy" in layers) != ctx.keep_noisy:
+                report.problems.append(f"{where}: layer rgb_noisy is {'missing' if ctx.keep_noisy else 'present'}, "
+                                       f"but the job's keep_noisy is {'true' if ctx.keep_noisy else 'false'}")
     if "json" in members:
         try:
             meta = json.loads(members["json"])
@@ -262,6 +273,10 @@ def _check_example(ctx: _Context, name: str, key: str, members: dict[str, bytes]
             report.problems.append(f"{where}: {key}.json does not parse ({error})")
         else:
             report.problems.extend(f"{where}: {p}" for p in check_meta(key, meta, ctx.resolution, ctx.fingerprint))
+            recorded = meta.get("render", {}).get("denoise") if isinstance(meta.get("render"), dict) else None
+            if ctx.denoised is not None and (recorded is not None) != ctx.denoised:
+                report.problems.append(f"{where}: render.denoise is {'null' if recorded is None else 'set'}, but the "
+                                       f"job's denoise is {'oidn' if ctx.denoised else 'none'}")
     if "npz" in members:
         try:
             points = decode_npz(members["npz"])

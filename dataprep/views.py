@@ -39,9 +39,9 @@ class ViewSettings:
     max_faces: int | None = None     # decimate to this face budget (None: keep all faces)
     target_height: float | None = None  # metres; None keeps the scan's own (metric) height
     compression: str = "zip"         # EXR compression (lossless only)
-    denoise: str = "none"            # "oidn": denoise the RGB with the maps as guides (dataprep.denoise)
-    denoise_quality: str = "high"    # OIDN filter quality
-    keep_noisy: bool = False         # with denoise: keep the raw RGB as the layer rgb_noisy
+    denoise: str = DenoiseSettings.denoise           # "oidn": denoise the RGB with the maps as guides
+    denoise_quality: str = DenoiseSettings.quality   # OIDN filter quality
+    keep_noisy: bool = DenoiseSettings.keep_noisy    # with denoise: keep the raw RGB as the layer rgb_noisy
 
     @property
     def denoise_settings(self) -> DenoiseSettings | None:

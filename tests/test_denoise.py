@@ -1,13 +1,14 @@
 """Denoising the shaded RGB (dataprep.denoise): closer to a converged render, alpha untouched,
 deterministic, recorded in the metadata, and refused where the job makes no sense."""
+import importlib.util
 import json
 
 import numpy as np
 import pytest
 
 from conftest import coloured_scan, sphere
-from dataprep.denoise import (CROP_GRID, CROP_MARGIN, DenoiseSettings, covered_box, denoise_example, denoise_rgba,
-                              guides_from_maps, oidn_filter)
+from dataprep.denoise import (CROP_GRID, CROP_MARGIN, DenoiseSettings, covered_box, covered_colour, denoise_example,
+                              denoise_rgba, guides_from_maps, oidn_filter)
 from dataprep.exr import read_example
 from dataprep.hdri import load_environment
 from dataprep.jobs import JobError, JobSpec, parse_job
@@ -19,6 +20,9 @@ from dataprep.verify import check_layers
 from dataprep.views import ViewSettings, camera_for, prepare_scan, render_views
 
 RESOLUTION = 96
+# pyoidn has wheels for x86-64 only (pyproject.toml): elsewhere the tests that run OIDN skip, and
+# the last test checks that such a machine refuses the denoiser with the reason.
+needs_oidn = pytest.mark.skipif(importlib.util.find_spec("pyoidn") is None, reason="pyoidn not installed here")
 
 
 def relmse(x, ref, where):
@@ -38,6 +42,7 @@ def _scene(scan, environment):
     return rs, camera, observe(rs, camera)
 
 
+@needs_oidn
 @pytest.mark.parametrize("subject", ["textured person", "smooth sphere"])
 def test_denoised_4_spp_is_closer_to_1024_spp_than_raw_inside_and_at_the_silhouette(tmp_path, sky, subject):
     # The smooth sphere is the case where guides taken as stored (one ray per pixel centre) made
@@ -74,6 +79,7 @@ def test_guides_are_premultiplied_by_alpha_and_grazed_pixels_take_the_nearest_hi
     np.testing.assert_allclose(n[0], [[0, 0, -1], [0, 0.5, 0], [0, 0.25, 0], [0, 0, 0]], atol=1e-7)
 
 
+@needs_oidn
 def test_same_inputs_and_thread_count_give_the_same_bytes(sky):
     rs, camera, maps = _scene(coloured_scan(sphere(0.5), 0.6), sky)
     raw = shade(rs, camera, 4, 1)
@@ -96,6 +102,7 @@ def test_covered_box_is_the_covered_pixels_widened_by_the_margin_and_snapped_to_
     assert covered_box(np.zeros((8, 8), np.float32)) is None
 
 
+@needs_oidn
 def test_the_denoised_box_matches_oidn_on_the_whole_frame_and_ignores_extra_background(sky):
     rs, camera, maps = _scene(coloured_scan(sphere(0.5), 0.6), sky)
     raw = shade(rs, camera, 4, 1)
@@ -110,7 +117,7 @@ def test_the_denoised_box_matches_oidn_on_the_whole_frame_and_ignores_extra_back
     rows, cols = covered_box(rgba[..., 3])
     assert (rows.stop - rows.start) * (cols.stop - cols.start) < 0.5 * rgba[..., 3].size
     boxed = denoise_rgba(rgba, albedo, normal, threads=1)
-    whole = np.where(rgba[..., 3:] > 0, np.maximum(oidn_filter(rgba[..., :3], albedo, normal, quality="high", threads=1), 0), 0)
+    whole = covered_colour(oidn_filter(rgba[..., :3], albedo, normal, quality="high", threads=1), rgba[..., 3:])
     covered = rgba[..., 3] > 0
     # The box moves the output by a small fraction of its error against a converged render
     # (measured here 6.0e-5 against 2.7e-3; at 512 px 3e-6 against 6e-3, docs/performance.md).
@@ -126,13 +133,24 @@ def test_the_denoised_box_matches_oidn_on_the_whole_frame_and_ignores_extra_back
     assert not denoise_rgba(empty, empty[..., :3], empty[..., :3]).any()
 
 
-def test_nan_in_the_rgb_is_refused_with_the_reason():
-    rgba = np.zeros((8, 8, 4), np.float32)
-    rgba[3, 3, 0] = np.nan
-    with pytest.raises(ValueError, match="NaN"):
-        denoise_rgba(rgba, np.zeros((8, 8, 3), np.float32), np.zeros((8, 8, 3), np.float32))
+def test_nan_in_the_rgb_its_alpha_or_a_guide_is_refused_with_the_reason_and_the_example():
+    zeros = np.zeros((8, 8, 3), np.float32)
+    for channel, guide, what in ((0, None, "RGBA"), (3, None, "RGBA"), (None, 0, "albedo guide"), (None, 1, "normal guide")):
+        rgba, guides = np.zeros((8, 8, 4), np.float32), [zeros.copy(), zeros.copy()]
+        if channel is not None:
+            rgba[3, 3, channel] = np.nan
+        else:
+            guides[guide][3, 3, 1] = np.inf
+        with pytest.raises(ValueError, match=f"the {what} to denoise holds NaN"):
+            denoise_rgba(rgba, *guides)
+    layers = {"rgb": np.full((8, 8, 4), np.nan, np.float32), "mask": np.ones((8, 8, 1), np.float32),
+              "albedo_front": zeros, "normal_front": zeros}
+    with pytest.raises(ValueError, match="^person_v003: the RGBA to denoise holds NaN"):
+        denoise_example(layers, DenoiseSettings("oidn"), threads=1, example_id="person_v003")
+    assert "rgb_noisy" not in layers  # nothing half-done is left in the example
 
 
+@needs_oidn
 def test_views_record_the_denoiser_and_keep_the_noisy_rgb_only_when_asked(tmp_path, sky):
     scan = prepare_scan(write_synth_person(tmp_path / "person", seed=0))
     settings = ViewSettings(resolution=48, spp=4, denoise="oidn", keep_noisy=True)
@@ -142,8 +160,12 @@ def test_views_record_the_denoiser_and_keep_the_noisy_rgb_only_when_asked(tmp_pa
     meta = json.loads((tmp_path / "kept" / "person_v000.json").read_text())
     assert meta["render"]["spp"] == 4
     record = meta["render"]["denoise"]
+    import pyoidn
+
+    from dataprep.variant import render_threads
     assert record["denoiser"] == "oidn" and record["quality"] == "high" and record["keep_noisy"] is True
-    assert record["oidn_version"].count(".") == 2 and record["threads"] >= 1 and "covered box" in record["region"]
+    assert record["oidn_version"] == pyoidn.version.oidn_version and record["threads"] == render_threads()
+    assert "covered box" in record["region"] and meta["software"]["pyoidn"] == "2.5.1.0"
     assert json.loads((tmp_path / "raw" / "person_v000.json").read_text())["render"]["denoise"] is None
     kept = read_example(tmp_path / "kept" / "person_v000.exr")
     plain = read_example(tmp_path / "plain" / "person_v000.exr")
@@ -158,6 +180,7 @@ def test_views_record_the_denoiser_and_keep_the_noisy_rgb_only_when_asked(tmp_pa
     assert any("rgb_noisy.A differs" in p for p in check_layers(kept, 48))
 
 
+@needs_oidn
 def test_denoise_example_leaves_the_geometry_maps_alone():
     rng = np.random.default_rng(0)
     mask = np.zeros((16, 16, 1), np.float32)
@@ -178,16 +201,23 @@ def test_job_keys_are_checked_and_old_jobs_keep_their_fingerprint():
     assert parse_job({}).render.denoise_settings is None
     for render, reason in (({"denoise": "optix"}, "not one of"), ({"keep_noisy": True}, "needs denoise"),
                            ({"denoise": "oidn", "keep_noisy": 1}, "expected true or false"),
-                           ({"denoise": "oidn", "denoise_quality": "best"}, "not one of")):
+                           ({"denoise": "oidn", "denoise_quality": "best"}, "not one of"),
+                           ({"denoise_quality": "fast"}, 'denoise_quality = "fast" .* needs denoise')):
         with pytest.raises(JobError, match=reason) as error:
             parse_job({"render": render}, "job.toml")
         assert "job.toml" in str(error.value) and "[render]" in str(error.value)
+    # OIDN on tiny images is not to be trusted (dataprep.denoise.MIN_RESOLUTION): a 1 px frame came back at 6% of its value.
+    with pytest.raises(JobError, match="at least 32 px") as error:
+        parse_job({"image": {"resolution": 16}, "render": {"denoise": "oidn"}}, "job.toml")
+    assert "[image] resolution" in str(error.value)
+    assert parse_job({"image": {"resolution": 16}}).image.resolution == 16  # without a denoiser any size still goes
     # The default job's fingerprint as computed before the denoise keys existed (commit e98a0f6):
     # datasets rendered then must still resume.
     assert JobSpec().fingerprint() == "d25bd195393d72aaff5e0ede16c09e047bdb814f31c7632baa5b5d15949e9a4f"
     assert parse_job({"render": {"denoise": "oidn"}}).fingerprint() != JobSpec().fingerprint()
 
 
+@needs_oidn
 def test_a_subject_smaller_than_a_pixel_centre_spacing_denoises_without_guides_from_hits():
     # Coverage but no pixel-centre hit anywhere (a thin limb far away): no nearest hit to copy, so
     # the guides stay 0 there; the denoiser must still run and keep coverage and background.
@@ -202,8 +232,9 @@ def test_a_subject_smaller_than_a_pixel_centre_spacing_denoises_without_guides_f
 
 
 def test_a_machine_without_pyoidn_refuses_the_denoiser_before_rendering(monkeypatch, tmp_path, capsys):
-    # pyoidn has wheels for x86-64 Linux and Windows only (pyproject.toml installs it there): on an
-    # ARM cluster the job must fail at load time with the reason, not once per example.
+    # pyoidn has wheels for x86-64 only (Linux, Windows, Intel macOS) (pyproject.toml installs it there): on an
+    # ARM cluster a job asking for it must stop before anything renders, with the reason, not fail
+    # once per example. The job file itself still parses there (it is the same job everywhere).
     import importlib.util
 
     import dataprep.denoise
@@ -212,10 +243,58 @@ def test_a_machine_without_pyoidn_refuses_the_denoiser_before_rendering(monkeypa
     real = importlib.util.find_spec
     monkeypatch.setattr(dataprep.denoise.importlib.util, "find_spec",
                         lambda name, *a: None if name == "pyoidn" else real(name, *a))
-    with pytest.raises(JobError, match="pyoidn") as error:
-        parse_job({"render": {"denoise": "oidn"}}, "arm.toml")
-    assert "arm.toml" in str(error.value) and "[render]" in str(error.value)
-    assert parse_job({"render": {"denoise": "none"}}).render.denoise_settings is None  # the default still works
-    scan = write_synth_person(tmp_path / "person", seed=0)
+    job = tmp_path / "arm.toml"
+    job.write_text('[render]\nspp = 16\ndenoise = "oidn"\n')
+    assert parse_job({"render": {"denoise": "oidn"}}).render.denoise == "oidn"
+    scan = write_synth_person(tmp_path / "scans" / "person", seed=0)
+    assert main(["render", "--scans", str(tmp_path / "scans"), "--job", str(job), "--out", str(tmp_path / "ds"),
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "pyoidn" in err and '[render] denoise = "oidn"' in err and not (tmp_path / "ds").exists()
     assert main(["view", "--scan", str(scan.parent), "--out", str(tmp_path / "out"), "--denoise", "oidn"]) == 2
     assert "pyoidn" in capsys.readouterr().err and not (tmp_path / "out").exists()
+    # Without the denoiser the same machine renders as before.
+    assert main(["view", "--scan", str(scan.parent), "--out", str(tmp_path / "plain"), "--resolution", "32",
+                 "--spp", "4", "--views", "1"]) == 0
+
+
+def test_view_flags_that_contradict_each_other_are_refused_with_the_flag(tmp_path, capsys):
+    from dataprep.cli import main
+
+    scan = write_synth_person(tmp_path / "person", seed=0)
+    for flags, reason in ((["--keep-noisy"], "keep_noisy (--keep-noisy) needs denoise"),
+                          (["--denoise-quality", "fast"], "--denoise-quality needs --denoise oidn"),
+                          (["--denoise", "oidn", "--resolution", "16"], "at least 32 px")):
+        assert main(["view", "--scan", str(scan), "--out", str(tmp_path / "out")] + flags) == 2, flags
+        assert reason in capsys.readouterr().err, flags
+    assert not (tmp_path / "out").exists()
+
+
+@needs_oidn
+def test_verify_checks_the_raw_rgb_and_that_the_layers_match_the_job(tmp_path):
+    from dataprep.execute import run_job
+    from dataprep.verify import verify_dataset
+
+    write_synth_person(tmp_path / "scans" / "person", seed=0)
+    job = parse_job({"image": {"resolution": 32}, "camera": {"views_per_scan": 1},
+                     "render": {"spp": 4, "denoise": "oidn", "keep_noisy": True}})
+    assert run_job(job, tmp_path / "scans", None, tmp_path / "ds", workers=0, progress=False).ok
+    assert verify_dataset(tmp_path / "ds").ok
+    # The manifest now says the job kept no raw RGB and used no denoiser: both disagree with the examples.
+    manifest = tmp_path / "ds" / "manifest.json"
+    data = json.loads(manifest.read_text())
+    data["job"]["render"].update(denoise="none", keep_noisy=False)
+    manifest.write_text(json.dumps(data))
+    problems = verify_dataset(tmp_path / "ds").problems
+    assert any("layer rgb_noisy is present, but the job's keep_noisy is false" in p for p in problems), problems
+    assert any("render.denoise is set, but the job's denoise is none" in p for p in problems), problems
+    # The raw layer gets the same value checks as rgb.
+    layers = {"rgb": np.zeros((4, 4, 4), np.float32), "mask": np.zeros((4, 4, 1), np.float32)}
+    from dataprep.schema import OBSERVATION_LAYERS
+    for layer in OBSERVATION_LAYERS:
+        layers[layer.name] = np.zeros((4, 4, len(layer.channels)), np.float32)
+    layers["rgb_noisy"] = layers["rgb"].copy()
+    layers["rgb_noisy"][1, 2, 0] = -0.5
+    assert any("rgb_noisy is negative" in p for p in check_layers(layers)), check_layers(layers)
+    layers["rgb_noisy"][1, 2, 0] = 0.5
+    assert any("rgb_noisy is not premultiplied" in p for p in check_layers(layers)), check_layers(layers)

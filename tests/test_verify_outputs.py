@@ -11,6 +11,7 @@ depth_front") at both resolutions.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import shutil
 from pathlib import Path
 
@@ -44,7 +45,10 @@ def scans(tmp_path_factory) -> Path:
     return root
 
 
-@pytest.mark.parametrize("resolution, denoise", [(32, False), (64, False), (64, True)])
+@pytest.mark.parametrize("resolution, denoise", [
+    (32, False), (64, False),
+    pytest.param(64, True, marks=pytest.mark.skipif(importlib.util.find_spec("pyoidn") is None,
+                                                    reason="pyoidn (x86-64 only) not installed here"))])
 def test_verify_passes_on_every_output(scans, tmp_path, resolution, denoise):
     write_synth_hdri(tmp_path / "hdri" / "sky.exr", seed=0)
     job = load_job(ROOT / "render_jobs" / "ci_tiny.toml")
