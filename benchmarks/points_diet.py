@@ -33,13 +33,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import io
 import json
 import os
 import statistics
 import tempfile
 import time
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -125,25 +123,12 @@ def today_sample(sampler: PointSampler, camera, settings, seed: int, parts: dict
     return out
 
 
-def npz(arrays: dict, stored=frozenset(), level: int | None = None) -> bytes:
-    """shards.encode_npz with a choice of stored members and deflate level (today: none stored, level 6)."""
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w") as archive:
-        for name in sorted(arrays):
-            member = io.BytesIO()
-            np.lib.format.write_array(member, np.ascontiguousarray(arrays[name]), allow_pickle=False)
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_STORED if name in stored else zipfile.ZIP_DEFLATED
-            info.external_attr = 0o644 << 16
-            archive.writestr(info, member.getvalue(), compresslevel=level)
-    return buffer.getvalue()
-
-
 def today_npz(arrays: dict) -> bytes:
-    return npz(arrays)
+    """shards.encode_npz as it was: every member deflated at the default level."""
+    return encode_npz(arrays, stored=frozenset())
 
 
-NPZ_OPTIONS = {"deflate all (today)": dict(), "deflate all, level 1": dict(level=1),
+NPZ_OPTIONS = {"deflate all (today)": dict(stored=frozenset()), "deflate all, level 1": dict(stored=frozenset(), level=1),
                "store xyz + normals (adopted)": dict(stored=NPZ_STORED),
                "store xyz + normals, level 1": dict(stored=NPZ_STORED, level=1),
                "store all": dict(stored=frozenset(name for name, *_ in POINT_ARRAYS))}
@@ -223,7 +208,7 @@ def cost(scan, views, settings, repeats: int) -> dict:
             timed(t, f"winding a={WINDING_ACCURACY:g} + re-check (adopted)", sampler.winding_numbers, q)
             # Option 2: npz encodings (encode and decode time, bytes).
             for label, options in NPZ_OPTIONS.items():
-                data = timed(t, f"npz {label}", lambda: npz(new, **options))
+                data = timed(t, f"npz {label}", lambda: encode_npz(new, **options))
                 timed(t, f"npz {label} decode", decode_npz, data)
                 sizes[label] = len(data)
             # Option 3: per-scan work today's code redid per view, and the texture gather.

@@ -24,7 +24,7 @@ from .exr import ExrError
 from .shards import ShardError
 from .jobs import JobError
 from .variant import VariantError
-from .denoise import DENOISERS, QUALITIES, DenoiseSettings, check_available, check_request
+from .denoise import DENOISERS, QUALITIES, DenoiseSettings, check_available, check_request, check_resolution
 from .views import ViewSettings, render_scan_file
 
 
@@ -68,7 +68,8 @@ def _settings(args) -> ViewSettings:
     if args.denoise == "none" and args.denoise_quality is not None:
         raise ValueError("--denoise-quality needs --denoise oidn")
     quality = args.denoise_quality or DenoiseSettings.quality
-    check_request(args.denoise, quality, args.keep_noisy, args.resolution)
+    check_request(args.denoise, quality, args.keep_noisy)
+    check_resolution(args.denoise, args.resolution)
     check_available(args.denoise)
     return ViewSettings(resolution=args.resolution, camera=args.camera, fov_deg=args.fov,
                         pitch_deg=args.pitch, spp=args.spp, sampler=args.sampler, seed=args.seed,

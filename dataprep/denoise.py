@@ -29,7 +29,6 @@ import importlib.util
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 DENOISERS = ("none", "oidn")
 QUALITIES = ("high", "balanced", "fast")
@@ -56,16 +55,19 @@ class DenoiseSettings:
         return None if denoise == "none" else cls(denoise, quality, keep_noisy)
 
 
-def check_request(denoise: str, quality: str, keep_noisy: bool, resolution: int | None = None) -> None:
+def check_request(denoise: str, quality: str, keep_noisy: bool) -> None:
     """ValueError for settings that contradict each other (a job's ``[render]`` keys, or the
     flags of ``dataprep view``): without a denoiser there is no raw RGB to keep and no quality to
-    choose; with one, the image must be at least ``MIN_RESOLUTION`` pixels."""
-    if denoise == "none":
-        if keep_noisy:
-            raise ValueError('keep_noisy (--keep-noisy) needs denoise = "oidn" (without a denoiser the RGB is the raw one)')
-        if quality != DenoiseSettings.quality:
-            raise ValueError(f'denoise_quality = "{quality}" (--denoise-quality) needs denoise = "oidn"')
-    elif resolution is not None and resolution < MIN_RESOLUTION:
+    choose."""
+    if denoise == "none" and keep_noisy:
+        raise ValueError('keep_noisy (--keep-noisy) needs denoise = "oidn" (without a denoiser the RGB is the raw one)')
+    if denoise == "none" and quality != DenoiseSettings.quality:
+        raise ValueError(f'denoise_quality = "{quality}" (--denoise-quality) needs denoise = "oidn"')
+
+
+def check_resolution(denoise: str, resolution: int) -> None:
+    """ValueError where a denoiser is asked for images smaller than ``MIN_RESOLUTION``."""
+    if denoise != "none" and resolution < MIN_RESOLUTION:
         raise ValueError(f'denoise = "{denoise}" needs images of at least {MIN_RESOLUTION} px (OIDN has too little '
                          f"context below that), got {resolution}")
 
@@ -114,6 +116,8 @@ def guides_from_maps(alpha: np.ndarray, mask: np.ndarray, albedo: np.ndarray,
     albedo = np.array(albedo, np.float32)
     normal = np.array(normal, np.float32)
     if grazed.any() and hit.any():
+        from scipy import ndimage  # here, not at import: it took ~0.14 s of every dataprep command's start
+
         # The nearest hit pixel (Euclidean, ties broken by scipy's fixed scan order).
         _, (rows, cols) = ndimage.distance_transform_edt(~hit, return_indices=True)
         albedo[grazed] = albedo[rows[grazed], cols[grazed]]

@@ -15,7 +15,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .denoise import DENOISERS, QUALITIES, DenoiseSettings, check_request
+from .denoise import DENOISERS, QUALITIES, DenoiseSettings, check_request, check_resolution
 from .points import PointSettings
 from .schema import LOSSLESS_COMPRESSIONS
 from .shade import DEFAULT_SAMPLER, SAMPLERS, check_sampler
@@ -221,7 +221,7 @@ def parse_job(data: dict, path: Path | str = "<job>") -> JobSpec:
     if abs(job.camera.pitch_deg) + job.camera.pitch_jitter_deg >= 90:
         raise JobError(path, "[camera] pitch_deg", "pitch plus its jitter must stay within (-90, 90)")
     try:
-        check_request(job.render.denoise, job.render.denoise_quality, job.render.keep_noisy, job.image.resolution)
+        check_resolution(job.render.denoise, job.image.resolution)
     except ValueError as error:
         raise JobError(path, "[image] resolution", str(error)) from error
     return job

@@ -46,19 +46,20 @@ def shard_name(index: int) -> str:
 NPZ_STORED = frozenset({"surface_xyz", "surface_normal", "near_xyz"})
 
 
-def encode_npz(arrays: dict[str, np.ndarray]) -> bytes:
+def encode_npz(arrays: dict[str, np.ndarray], stored: frozenset[str] = NPZ_STORED, level: int | None = None) -> bytes:
     """An .npz (np.load reads it) with fixed member timestamps, so equal arrays give equal bytes
-    (np.savez stamps members with the current time). Members named in ``NPZ_STORED`` are stored,
-    the others deflated: the choice depends on the name only, never on the data."""
+    (np.savez stamps members with the current time). Members named in ``stored`` are stored,
+    the others deflated (at zlib's default level unless ``level``): the choice depends on the
+    name only, never on the data. The shards use the defaults; benchmarks/points_diet.py the others."""
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w") as archive:
         for name in sorted(arrays):
             member = io.BytesIO()
             np.lib.format.write_array(member, np.ascontiguousarray(arrays[name]), allow_pickle=False)
             info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = zipfile.ZIP_STORED if name in NPZ_STORED else zipfile.ZIP_DEFLATED
+            info.compress_type = zipfile.ZIP_STORED if name in stored else zipfile.ZIP_DEFLATED
             info.external_attr = 0o644 << 16
-            archive.writestr(info, member.getvalue())
+            archive.writestr(info, member.getvalue(), compresslevel=level)
     return buffer.getvalue()
 
 
