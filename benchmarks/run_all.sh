@@ -23,6 +23,7 @@ run() {  # run NAME ARGS...: benchmarks/NAME.py ARGS --json OUT/NAME.json, outpu
 run render_stages
 run render_scaling
 run render_memory
+run decode_memory --before bd7a153
 run peers
 run loader
 run training --keep "$OUT/train"

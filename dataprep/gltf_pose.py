@@ -36,7 +36,7 @@ from urllib.parse import unquote
 import numpy as np
 from trimesh.transformations import quaternion_matrix
 
-from .mesh_files import GLB_JSON, glb_document
+from .mesh_files import GLB_JSON, check_accessors, glb_document
 from .scan import ScanError
 
 DTYPES = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
@@ -57,6 +57,11 @@ def posed_gltf(path: Path) -> bytes | None:
         document = glb_document(data) if glb else json.loads(data)
     except (ValueError, struct.error):
         return None
+    if not isinstance(document, dict):
+        return None
+    # Every count the reader below allocates from is backed by bytes (load_scan has checked this
+    # already; posed_gltf may be called on its own).
+    check_accessors(path, document)
     nodes = document.get("nodes", [])
     todo = [i for i, node in enumerate(nodes)
             if "mesh" in node and ("skin" in node or any(_morph_weights(path, document, i)))]

@@ -6,6 +6,21 @@ file's own structure (OBJ records, the PLY header's counts, the GLB header and c
 and raise a ScanError naming the file, the line or byte count, and the reason. Written by hand
 because the readers the project uses do not refuse such files (trimesh 4 loaded the cut files of
 tests/test_mesh_files.py as partial meshes when this was written).
+
+Every count a file declares is bounded by the bytes that back it before any reader allocates
+from it (a 680-byte GLB whose POSITION accessor claimed 1e9 vertices and had no bufferView became
+a 24 GB ``np.zeros`` and an OOM-killed worker):
+
+- OBJ declares no counts: readers allocate per record read, so memory follows the file's size,
+  and `check_obj` refuses faces that refer past the records there are.
+- PLY: the header's element counts against the body's bytes (binary) or lines (ascii).
+- glTF/GLB (`check_accessors`): an accessor with a bufferView must fit in it (byteOffset, stride,
+  component size and count); a sparse accessor's indices and values must fit in theirs. An
+  accessor without a bufferView (zeros by glTF 2.0) has no bytes of its own: as an attribute or
+  morph target of a primitive it may not claim more elements than that primitive's largest
+  byte-backed attribute (glTF 2.0 requires every attribute of a primitive to have the same
+  count), as the placeholder of a Draco-compressed primitive at most DRACO_ELEMENTS_PER_BYTE per
+  byte of the compressed stream, and anywhere else at most MAX_UNBACKED_COUNT elements.
 """
 from __future__ import annotations
 
@@ -24,6 +39,16 @@ OBJ_FIELDS = {"v": 3, "vt": 1, "vn": 3}     # numeric fields a record needs at l
 # A face corner: "v", "v/vt", "v/vt/vn" or "v//vn" (1-based, negative = relative).
 OBJ_CORNER = re.compile(r"(-?\d+)(?:/(-?\d+)(?:/(-?\d+))?|//(-?\d+))?")
 GLB_JSON = 0x4E4F534A                        # chunk type of a GLB's JSON chunk
+COMPONENT_BYTES = {5120: 1, 5121: 1, 5122: 2, 5123: 2, 5125: 4, 5126: 4}
+TYPE_SHAPES = {"SCALAR": (1, 1), "VEC2": (2, 1), "VEC3": (3, 1), "VEC4": (4, 1),
+               "MAT2": (2, 2), "MAT3": (3, 3), "MAT4": (4, 4)}       # (rows, columns)
+SPARSE_INDEX_TYPES = (5121, 5123, 5125)
+# A bufferView-less accessor that no byte-backed attribute bounds (an inverseBindMatrices or
+# animation accessor of zeros): more elements than any real rig or clip holds.
+MAX_UNBACKED_COUNT = 1 << 20
+# Draco's edgebreaker stores connectivity in ~2 bits per triangle and quantised positions in about
+# a byte per vertex: 64 elements per compressed byte is far above what a real stream decodes to.
+DRACO_ELEMENTS_PER_BYTE = 64
 
 
 def glb_document(data: bytes) -> dict:
@@ -110,6 +135,8 @@ def check_ply(path: Path) -> None:
         if words[:1] == ["format"] and len(words) >= 2:
             fmt = words[1]
         elif words[:1] == ["element"] and len(words) == 3:
+            if not words[2].isdigit():
+                raise ScanError(path, f"PLY header: element {words[1]} count {words[2]!r} is not a whole number")
             elements.append((words[1], int(words[2]), []))
         elif words[:1] == ["property"] and elements:
             if words[1] == "list" and len(words) == 5:
@@ -157,6 +184,7 @@ def check_glb(path: Path) -> None:
     sizes = [binary if "uri" not in buffer else _uri_size(path, k, buffer)
              for k, buffer in enumerate(document.get("buffers", []))]
     _check_buffer_views(path, document, sizes)
+    check_accessors(path, document)
 
 
 def check_gltf(path: Path) -> None:
@@ -166,8 +194,11 @@ def check_gltf(path: Path) -> None:
         document = json.loads(path.read_bytes())
     except (ValueError, UnicodeDecodeError) as err:
         raise ScanError(path, f"malformed glTF: not JSON ({err}; a cut-off file?)") from None
+    if not isinstance(document, dict):
+        raise ScanError(path, "malformed glTF: the JSON is not an object")
     sizes = [_uri_size(path, k, buffer) for k, buffer in enumerate(document.get("buffers", []))]
     _check_buffer_views(path, document, sizes)
+    check_accessors(path, document)
 
 
 def _uri_size(path: Path, k: int, buffer: dict) -> int:
@@ -196,3 +227,108 @@ def _check_buffer_views(path: Path, document: dict, sizes: list[int]) -> None:
         end = view.get("byteOffset", 0) + view.get("byteLength", 0)
         if end > available:
             raise ScanError(path, f"truncated: bufferView {k} ends at byte {end} of a {available}-byte buffer")
+
+
+def _integer(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _element_bytes(path: Path, k: int, accessor: dict) -> int:
+    """Bytes of one element of accessor `k`; matrix columns start on 4-byte boundaries (glTF 2.0,
+    "Data Alignment")."""
+    component, shape = COMPONENT_BYTES.get(accessor.get("componentType")), TYPE_SHAPES.get(accessor.get("type"))
+    if component is None or shape is None:
+        raise ScanError(path, f"accessor {k}: componentType {accessor.get('componentType')!r} / type "
+                              f"{accessor.get('type')!r} is not one of glTF 2.0's")
+    rows, columns = shape
+    column = rows * component if columns == 1 else -(-rows * component // 4) * 4
+    return column * columns
+
+
+def _view_fits(path: Path, views: list, what: str, view_index, offset, count: int, element: int,
+               strided: bool = True) -> None:
+    """`count` elements of `element` bytes at `offset` of bufferView `view_index` (its byteStride
+    where `strided`) lie inside it."""
+    if not _integer(view_index) or view_index >= len(views):
+        raise ScanError(path, f"{what}: bufferView {view_index!r} out of range (the file has {len(views)})")
+    view = views[view_index]
+    offset = offset if offset is not None else 0
+    length, stride = view.get("byteLength", 0), (view.get("byteStride") if strided else None) or element
+    if not (_integer(offset) and _integer(length) and _integer(stride)):
+        raise ScanError(path, f"{what}: byteOffset / byteLength / byteStride of bufferView {view_index} "
+                              "are not whole numbers")
+    need = offset + (count - 1) * stride + element if count else 0
+    if need > length:
+        raise ScanError(path, f"{what}: {count} elements need {need} bytes of bufferView {view_index}, "
+                              f"which holds {length}")
+
+
+def check_accessors(path: Path, document: dict) -> None:
+    """Every accessor's count is backed by bytes (see the module docstring); ScanError naming the
+    accessor otherwise. Reads only the JSON: the bufferViews are checked against their buffers by
+    `_check_buffer_views`."""
+    accessors, views = document.get("accessors", []), document.get("bufferViews", [])
+    if not isinstance(accessors, list) or not isinstance(views, list):
+        raise ScanError(path, "malformed glTF: accessors and bufferViews must be lists")
+    for k, accessor in enumerate(accessors):
+        count = accessor.get("count") if isinstance(accessor, dict) else None
+        if not _integer(count):
+            raise ScanError(path, f"accessor {k}: count {count!r} is not a whole number")
+        element = _element_bytes(path, k, accessor)
+        if "bufferView" in accessor:
+            _view_fits(path, views, f"accessor {k}", accessor["bufferView"], accessor.get("byteOffset"),
+                       count, element)
+        sparse = accessor.get("sparse")
+        if sparse is not None:
+            n = sparse.get("count") if isinstance(sparse, dict) else None
+            if not _integer(n) or not 1 <= n <= count:
+                raise ScanError(path, f"accessor {k} is sparse with count {n!r}, not in [1, {count}] (its count)")
+            indices, values = sparse.get("indices"), sparse.get("values")
+            if not isinstance(indices, dict) or not isinstance(values, dict):
+                raise ScanError(path, f"accessor {k} is sparse without its indices and values")
+            if indices.get("componentType") not in SPARSE_INDEX_TYPES:
+                raise ScanError(path, f"accessor {k} is sparse and its indices' componentType "
+                                      f"{indices.get('componentType')!r} is not an unsigned integer type")
+            _view_fits(path, views, f"accessor {k} is sparse: its indices", indices.get("bufferView"),
+                       indices.get("byteOffset"), n, COMPONENT_BYTES[indices["componentType"]], strided=False)
+            _view_fits(path, views, f"accessor {k} is sparse: its values", values.get("bufferView"),
+                       values.get("byteOffset"), n, element, strided=False)
+    bounds = _unbacked_bounds(path, document, accessors, views)
+    for k, accessor in enumerate(accessors):
+        if "bufferView" not in accessor:
+            bound, why = bounds.get(k, (MAX_UNBACKED_COUNT, f"the {MAX_UNBACKED_COUNT} allowed where no byte-backed "
+                                                            "attribute of a mesh primitive bounds it"))
+            if accessor["count"] > bound:
+                raise ScanError(path, f"accessor {k} has no bufferView (no bytes of its own) and declares "
+                                      f"{accessor['count']} elements, more than {why}")
+
+
+def _unbacked_bounds(path: Path, document: dict, accessors: list, views: list) -> dict[int, tuple[int, str]]:
+    """accessor index -> (the most elements it may claim without a bufferView, why), for the
+    accessors that mesh primitives use."""
+    bounds: dict[int, tuple[int, str]] = {}
+
+    def allow(k, bound: int, why: str) -> None:
+        if _integer(k) and k < len(accessors) and bound > bounds.get(k, (-1, ""))[0]:
+            bounds[k] = (bound, why)
+
+    for m, mesh in enumerate(document.get("meshes", []) if isinstance(document.get("meshes"), list) else []):
+        for p, primitive in enumerate(mesh.get("primitives", []) if isinstance(mesh, dict) else []):
+            if not isinstance(primitive, dict):
+                continue
+            targets = [t for t in primitive.get("targets", []) if isinstance(t, dict)]
+            attributes = [a for group in (primitive.get("attributes", {}), *targets) if isinstance(group, dict)
+                          for a in group.values() if _integer(a) and a < len(accessors)]
+            draco = primitive.get("extensions", {}).get("KHR_draco_mesh_compression")
+            where = f"mesh {m} primitive {p}"
+            if isinstance(draco, dict) and _integer(draco.get("bufferView")) and draco["bufferView"] < len(views):
+                stream = views[draco["bufferView"]].get("byteLength", 0)
+                bound = DRACO_ELEMENTS_PER_BYTE * stream if _integer(stream) else 0
+                for k in [*attributes, primitive.get("indices")]:
+                    allow(k, bound, f"{DRACO_ELEMENTS_PER_BYTE} per byte of the {stream}-byte Draco stream of {where}")
+                continue
+            backed = [accessors[a]["count"] for a in attributes if "bufferView" in accessors[a]]
+            if backed:
+                for k in attributes:
+                    allow(k, max(backed), f"the {max(backed)} of the byte-backed attributes of {where}")
+    return bounds

@@ -34,21 +34,23 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import re
 import struct
 import tomllib
 from collections import defaultdict
 from dataclasses import dataclass, replace
 from pathlib import Path
+from urllib.parse import unquote
 
 import numpy as np
 import trimesh
 from PIL import Image
 
 from .canonical import AXES, EXPLICIT_RANGE_M, UNITS, rotation_to_canonical
-from .colour import decode_8bit_srgb, linear_to_srgb, srgb_to_linear
+from .colour import decode_8bit_srgb, decode_srgb, linear_to_srgb, rows_per_chunk, srgb_to_linear
 from .gltf_pose import posed_gltf
-from .mesh_files import check_mesh_file, glb_document
+from .mesh_files import GLB_JSON, check_mesh_file, glb_document
 from .scan import Scan, ScanError
 
 MESH_EXTS = (".obj", ".ply", ".glb", ".gltf")
@@ -127,6 +129,14 @@ def _folder_source(folder: Path, mesh: Path | None = None) -> ScanSource:
     sidecar = folder / SIDECAR
     try:
         settings = read_sidecar(sidecar) if sidecar.is_file() else {}
+        for key in ("mesh", "albedo"):
+            # Refused here, at discovery: a file outside the folder is neither fingerprinted nor
+            # the scan's own (docs/scans.md, "Files a scan reads").
+            if key in settings:
+                target = os.path.normpath(os.path.join(os.path.abspath(folder), settings[key]))
+                if os.path.commonpath([os.path.abspath(folder), target]) != os.path.abspath(folder):
+                    raise ScanError(sidecar, f"key {key!r}: {settings[key]!r} ({target}) lies outside the scan "
+                                             f"folder; a scan reads only files inside its folder")
         if mesh is None and "mesh" in settings:
             mesh = folder / settings["mesh"]
         elif mesh is None:
@@ -202,12 +212,19 @@ def load_scan(source: ScanSource) -> Scan:
         raise ScanError(path, "mesh file not found")
     fmt = path.suffix.lower().lstrip(".")
     try:
+        inside(source, path, "the mesh")
+        # Before check_mesh_file and trimesh, which would read what the file names.
+        named, notes = named_textures(source)
         check_mesh_file(path)     # truncated or malformed files are errors, not partial meshes
-        named, notes = _named_textures(path, fmt)
     except OSError as err:        # unreadable mesh or MTL (permissions, a folder named *.obj)
         raise ScanError(err.filename or path, f"cannot read: {err.strerror or err}") from None
-    parts = _read_parts(path, fmt)
-    vertices, faces, uv, texture, colours, texture_source, albedo_notes = _albedo(source, parts, fmt, named)
+    # The textures this module decodes itself (the sidecar's, or an OBJ/PLY's only one) reach
+    # trimesh as a 1x1 stand-in: its own decoded copy cost 4 bytes a texel beside ours. Should the
+    # file turn out to need trimesh's images after all (several materials), it is read again.
+    own = named if source.albedo is not None or len(named) == 1 else []
+    parts = _read_parts(path, fmt, own)
+    vertices, faces, uv, texture, colours, texture_source, albedo_notes = _albedo(
+        source, parts, fmt, named, reread=(lambda: _read_parts(path, fmt)) if own else None)
     if not np.isfinite(vertices).all():
         bad = int((~np.isfinite(vertices)).any(axis=1).sum())
         raise ScanError(path, f"{bad} vertices are NaN or infinite")
@@ -221,7 +238,29 @@ def load_scan(source: ScanSource) -> Scan:
                 texture=texture, vertex_colors=colours, texture_source=texture_source, notes=notes)
 
 
-def _read_parts(path: Path, fmt: str) -> list[trimesh.Trimesh]:
+class _StandInResolver(trimesh.resolvers.FilePathResolver):
+    """trimesh's resolver, but the files in `stand_in` read as a 1x1 PNG."""
+
+    def __init__(self, path: Path, stand_in: list[Path]):
+        super().__init__(str(path))
+        self.stand_in = {os.path.abspath(p) for p in stand_in}
+
+    def get(self, name: str):
+        if os.path.abspath(os.path.join(self.parent, name.strip())) in self.stand_in:
+            return STAND_IN_PNG
+        return super().get(name)
+
+
+def _png_bytes(image: Image.Image) -> bytes:
+    buffer = io.BytesIO()
+    image.save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+STAND_IN_PNG = _png_bytes(Image.new("RGB", (1, 1), (128, 128, 128)))
+
+
+def _read_parts(path: Path, fmt: str, stand_in: list[Path] = ()) -> list[trimesh.Trimesh]:
     # trimesh ignores skins and morph targets: hand it the file with those meshes posed.
     posed = posed_gltf(path) if fmt in ("glb", "gltf") else None
     try:
@@ -229,7 +268,7 @@ def _read_parts(path: Path, fmt: str) -> list[trimesh.Trimesh]:
         # The resolver finds a .gltf's external buffers and images beside the file.
         source = str(path) if posed is None else io.BytesIO(posed)
         scene = trimesh.load_scene(source, file_type=fmt, process=False,
-                                   resolver=trimesh.resolvers.FilePathResolver(path))
+                                   resolver=_StandInResolver(path, list(stand_in)))
         parts = [g for g in scene.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
     except Exception as err:      # trimesh raises anything from ValueError to KeyError
         raise ScanError(path, f"cannot read mesh ({type(err).__name__}: {err})") from None
@@ -238,9 +277,30 @@ def _read_parts(path: Path, fmt: str) -> list[trimesh.Trimesh]:
     return parts
 
 
-def _named_textures(path: Path, fmt: str) -> tuple[list[Path], list[str]]:
-    """Texture files the mesh file itself names, each checked to exist (trimesh only logs a
-    warning for a missing one and carries on without it)."""
+def inside(source: ScanSource, path: Path, what: str) -> Path:
+    """`path`, a file the scan reads, if the folder rule allows it (docs/scans.md, "Files a scan
+    reads"); ScanError naming the file and the rule otherwise. Lexical (``os.path.normpath`` of the
+    absolute path, symlinks not followed), so a name with '..' or an absolute one cannot leave the
+    folder that `inputs.scan_files` fingerprints."""
+    folder, target = os.path.abspath(source.folder), os.path.abspath(path)
+    if os.path.commonpath([folder, target]) != folder or target == folder:
+        raise ScanError(os.path.normpath(path),
+                        f"{what} lies outside the scan folder {source.folder}: a scan reads only files "
+                        "inside its folder (no absolute paths, no '..' out of it)")
+    if source.texture_prefix and (os.path.dirname(target) != folder
+                                  or not os.path.basename(target).startswith(source.texture_prefix)):
+        raise ScanError(path, f"{what} is not beside {source.mesh.name if source.mesh else 'the mesh'} and named "
+                              f"after it ({source.texture_prefix}*): a mesh loose in the scan root reads only "
+                              "such files; give the scan its own folder")
+    return path
+
+
+def named_textures(source: ScanSource) -> tuple[list[Path], list[str]]:
+    """Texture files the mesh file itself names (OBJ map_Kd in its MTL files, PLY TextureFile),
+    each checked to exist (trimesh only logs a warning for a missing one and carries on without
+    it) and to lie where the scan may read it, as must every MTL and a glTF's external buffers
+    and images (`inside`)."""
+    path, fmt = source.mesh, source.mesh.suffix.lower().lstrip(".")
     notes, found = [], []
     if fmt == "obj":
         data = path.read_bytes()
@@ -249,21 +309,60 @@ def _named_textures(path: Path, fmt: str) -> tuple[list[Path], list[str]]:
             if mtl is None:
                 notes.append(f"material library {match.group(1).decode('utf-8', 'replace')} not found")
                 continue
+            inside(source, mtl, f"material library named in {path.name}")
             for line in mtl.read_text(encoding="utf-8", errors="replace").splitlines():
                 words = line.split()
                 if len(words) > 1 and words[0].lower() == "map_kd":
-                    tex = _existing(mtl.parent, " ".join(words[1:]))
+                    name = " ".join(words[1:])
+                    tex = _existing(mtl.parent, name)
                     if tex is None:
                         raise ScanError(mtl.parent / words[-1], f"texture named in {mtl.name} not found")
+                    # trimesh looks the name up beside the OBJ, not the MTL: that file may not leave either.
+                    for candidate in (tex, _existing(path.parent, name)):
+                        if candidate is not None:
+                            inside(source, candidate, f"texture named in {mtl.name}")
                     found.append(tex)
+        # trimesh reads the first 'mtllib' anywhere in the text, a comment included.
+        first = re.search(rb"mtllib[ \t]*(.*?)[ \t]*\r?$", data, re.M)
+        if first is not None and (mtl := _existing(path.parent, first.group(1).decode("utf-8", "replace"))):
+            inside(source, mtl, f"material library named in {path.name}")
     elif fmt == "ply":
         header = path.read_bytes()[:65536].split(b"end_header")[0].decode("latin-1")
         for name in re.findall(r"^comment\s+TextureFile\s+(.+?)\s*$", header, re.M):
             tex = _existing(path.parent, name)
             if tex is None:
                 raise ScanError(path.parent / name, f"texture named in {path.name} not found")
-            found.append(tex)
+            found.append(inside(source, tex, f"texture named in {path.name}"))
+    elif fmt in ("glb", "gltf"):
+        for kind, uri in gltf_uris(path):
+            inside(source, path.parent / unquote(uri), f"{kind} named in {path.name}")
     return list(dict.fromkeys(found)), notes
+
+
+def gltf_document(path: Path) -> dict | None:
+    """The JSON of a .gltf, or of a GLB's first chunk (read without its binary chunk); None when
+    the file has none (check_mesh_file then says what is wrong with it)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(20)
+            if head[:4] == b"glTF":
+                if len(head) < 20:
+                    return None
+                length, kind = struct.unpack_from("<II", head, 12)
+                document = json.loads(f.read(length)) if kind == GLB_JSON else None
+            else:
+                document = json.loads(head + f.read())
+    except (ValueError, struct.error):
+        return None
+    return document if isinstance(document, dict) else None
+
+
+def gltf_uris(path: Path) -> list[tuple[str, str]]:
+    """("buffer" or "image", uri) of every external (not data:) file a glTF/GLB names."""
+    document = gltf_document(path) or {}
+    return [(kind, item["uri"]) for kind, key in (("buffer", "buffers"), ("image", "images"))
+            for item in (document.get(key) if isinstance(document.get(key), list) else [])
+            if isinstance(item, dict) and isinstance(item.get("uri"), str) and not item["uri"].startswith("data:")]
 
 
 def _existing(folder: Path, name: str) -> Path | None:
@@ -301,21 +400,61 @@ def read_texture(path: Path) -> tuple[np.ndarray, list[str]]:
         raise ScanError(path, f"cannot decode texture ({type(err).__name__}: {err})") from None
 
 
+def _check_decodes(path: Path) -> None:
+    """The image at `path` decodes (its pixels are read and dropped, never converted)."""
+    try:
+        with Image.open(path) as image:
+            image.load()
+    except Exception as err:      # noqa: BLE001 - PIL's errors, as in read_texture
+        raise ScanError(path, f"cannot decode texture ({type(err).__name__}: {err})") from None
+
+
+GREY_16BIT = ("I;16", "I;16B", "I;16L", "I")
+
+
+def _row_chunks(image: Image.Image):
+    """(first row, last row + 1, the rows as an image) in chunks of `colour.rows_per_chunk`: a
+    mode conversion per chunk costs a chunk, not a second full-size image (every conversion used
+    here works pixel by pixel, so the result is the same as converting the whole image)."""
+    width, height = image.size
+    step = rows_per_chunk(width)
+    for top in range(0, height, step):
+        bottom = min(height, top + step)
+        yield top, bottom, image.crop((0, top, width, bottom))
+
+
 def _linear_image(image: Image.Image, factor: np.ndarray | None = None) -> tuple[np.ndarray, list[str]]:
+    """Decode through the sRGB tables of `colour` (bit-identical to a float64 decode), row chunk by
+    row chunk into one float32 output: the peak is the decoded image plus a chunk."""
     notes = []
-    if image.mode in ("I;16", "I;16B", "I;16L", "I"):       # 16-bit grey, still sRGB-encoded
-        grey = srgb_to_linear(np.clip(np.asarray(image, dtype=np.float64) / 65535.0, 0, 1))
-        linear = np.repeat(grey[..., None], 3, axis=2).astype(np.float32)
-    else:
-        linear = decode_8bit_srgb(np.asarray(image.convert("RGB")))
-    if image.mode in ("RGBA", "LA", "PA") or "transparency" in image.info:
-        alpha = np.asarray(image.convert("RGBA"))[..., 3]
-        if alpha.min() < 255:
-            notes.append(f"texture alpha dropped ({np.mean(alpha < 255):.1%} of texels not opaque)")
+    width, height = image.size
+    linear = np.empty((height, width, 3), np.float32)
+    for top, bottom, rows in _row_chunks(image):
+        if image.mode in GREY_16BIT:       # 16-bit grey, still sRGB-encoded
+            codes = np.asarray(rows)
+            if codes.dtype != np.uint16:   # "I" is int32, "I;16B" big-endian
+                codes = np.clip(codes, 0, 65535).astype(np.uint16)
+            decode_srgb(codes, out=linear[top:bottom, :, 0])
+            linear[top:bottom, :, 1:] = linear[top:bottom, :, :1]
+        else:
+            decode_srgb(np.asarray(rows if rows.mode == "RGB" else rows.convert("RGB")), out=linear[top:bottom])
+    if (note := _alpha_note(image)) is not None:
+        notes.append(note)
     if factor is not None and not np.all(factor == 1.0):
-        linear = linear * factor.astype(np.float32)
+        linear *= factor.astype(np.float32)
         notes.append(f"texture multiplied by baseColorFactor {np.round(factor, 4).tolist()}")
     return linear, notes
+
+
+def _alpha_note(image: Image.Image) -> str | None:
+    """A note when the image has alpha (a band or a transparent colour) that is not opaque."""
+    if not (image.mode in ("RGBA", "LA", "PA") or "transparency" in image.info):
+        return None
+    transparent = sum(sum(rows.convert("RGBA").getchannel("A").histogram()[:255])
+                      for _, _, rows in _row_chunks(image))
+    if not transparent:
+        return None
+    return f"texture alpha dropped ({transparent / (image.size[0] * image.size[1]):.1%} of texels not opaque)"
 
 
 def _material_image(material) -> Image.Image | None:
@@ -329,8 +468,9 @@ def _factor(material) -> np.ndarray | None:
     return None if value is None else np.asarray(value, dtype=np.float64)[:3] / 255.0
 
 
-def _albedo(source: ScanSource, parts: list[trimesh.Trimesh], fmt: str, named: list[Path]):
-    """(vertices, faces, uv, texture, vertex_colours, texture_source, notes) for the parts."""
+def _albedo(source: ScanSource, parts: list[trimesh.Trimesh], fmt: str, named: list[Path], reread=None):
+    """(vertices, faces, uv, texture, vertex_colours, texture_source, notes) for the parts;
+    `reread()` gives the parts with trimesh's own images where `parts` hold stand-ins."""
     path = source.mesh
     textured = [p for p in parts if isinstance(p.visual, trimesh.visual.TextureVisuals)]
     coloured = [p for p in parts
@@ -342,7 +482,7 @@ def _albedo(source: ScanSource, parts: list[trimesh.Trimesh], fmt: str, named: l
     has_texture = any(_material_image(m) is not None for m in materials) if embedded else bool(named)
 
     if source.albedo is not None:
-        texture, notes = read_texture(source.albedo)
+        texture, notes = read_texture(inside(source, source.albedo, f"albedo named in {SIDECAR}"))
         return (*_with_uv(path, parts, source.albedo.name), texture, None, source.albedo,
                 [f"albedo {source.albedo.name} from {SIDECAR}", *notes])
     if coloured and len(coloured) == len(parts):
@@ -370,7 +510,11 @@ def _albedo(source: ScanSource, parts: list[trimesh.Trimesh], fmt: str, named: l
         raise ScanError(path, "cannot decode its embedded baseColorTexture")
     if has_texture:
         for texture_path in named:     # trimesh skips a texture it cannot decode: fail instead
-            read_texture(texture_path)
+            _check_decodes(texture_path)
+        if reread is not None:
+            parts = reread()
+            materials = list({id(p.visual.material): p.visual.material for p in parts
+                              if isinstance(p.visual, trimesh.visual.TextureVisuals)}.values())
         return _packed(path, parts, materials)
     loose = loose_textures(source.folder, source.texture_prefix)
     if len(loose) > 1:
@@ -378,7 +522,7 @@ def _albedo(source: ScanSource, parts: list[trimesh.Trimesh], fmt: str, named: l
         raise ScanError(path, f"ambiguous: several loose textures ({names}); name one with "
                               f"albedo = \"...\" in {SIDECAR}")
     if loose and textured and all(p.visual.uv is not None for p in parts):
-        texture, notes = read_texture(loose[0])
+        texture, notes = read_texture(inside(source, loose[0], "loose texture"))
         return (*_with_uv(path, parts, loose[0].name), texture, None, loose[0],
                 [f"albedo from loose texture {loose[0].relative_to(source.folder)}", *notes])
     if textured and len(textured) == len(parts) and all(_factor(m) is not None for m in materials):
@@ -443,15 +587,20 @@ def _packed(path: Path, parts, materials):
         factor, image = _factor(material), getattr(material, "baseColorTexture", None)
         if image is not None and factor is not None and not np.all(factor == 1.0):
             linear, _ = _linear_image(image, factor)
-            material.baseColorTexture = Image.fromarray(
-                np.round(linear_to_srgb(linear) * 255).astype(np.uint8))
+            encoded = np.empty(linear.shape, np.uint8)
+            step = rows_per_chunk(linear.shape[1])
+            for top in range(0, len(linear), step):          # float64 a chunk at a time
+                rows = slice(top, top + step)
+                encoded[rows] = np.round(linear_to_srgb(linear[rows]) * 255)
+            del linear
+            material.baseColorTexture = Image.fromarray(encoded)
             material.baseColorFactor = None
     try:
         merged = trimesh.util.concatenate(parts)
         # The packed atlas is RGBA with transparent padding: its alpha says nothing about the scan.
         texture, _ = _linear_image(_material_image(merged.visual.material).convert("RGB"))
         notes = [note for m in materials if _material_image(m) is not None
-                 for note in _linear_image(_material_image(m))[1] if "alpha" in note]
+                 if (note := _alpha_note(_material_image(m))) is not None]
     except Exception as err:
         raise ScanError(path, f"cannot combine its {len(materials)} materials' textures "
                               f"({type(err).__name__}: {err})") from None

@@ -22,9 +22,18 @@ OPENCV_TO_MITSUBA_SENSOR = np.diag([-1.0, -1.0, 1.0, 1.0])
 
 def _albedo_texture(mi, scan: Scan) -> dict:
     if scan.texture is not None and scan.uv is not None:
+        texture = np.ascontiguousarray(scan.texture, np.float32)
         # raw=True: the array is already linear albedo; Mitsuba must not decode it as sRGB again.
-        return {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(scan.texture, np.float32)),
-                "raw": True, "filter_type": "bilinear", "wrap_mode": "repeat"}
+        spec = {"type": "bitmap", "raw": True, "filter_type": "bilinear", "wrap_mode": "repeat"}
+        if min(texture.shape[:2]) < 2:
+            # Only a Bitmap gets Mitsuba's up-sampling of textures under 2x2 texels.
+            return {**spec, "bitmap": mi.Bitmap(texture)}
+        # As a tensor, not a Bitmap: measured on Mitsuba 3.9.1 (llvm), mi.TensorXf maps the
+        # float32 array without copying it, so the plugin's input is the scan's own buffer; a
+        # Bitmap was copied twice more (setting up an 8192^2 texture: 2.7 GB peak -> 1.1 GB; the
+        # same texels, so the same renders). Dr.Jit's texture still makes its own copy, padded to
+        # RGBA float32 (16 bytes a texel), at the first render.
+        return {**spec, "data": mi.TensorXf(texture)}
     if scan.vertex_colors is not None:
         return {"type": "mesh_attribute", "name": "vertex_color"}
     raise ValueError(f"scan {scan.scan_id} has no albedo")
@@ -43,6 +52,9 @@ def build_mesh(mi, scan: Scan, normals: ShadingNormals | None = None):
     mesh = mi.Mesh(scan.scan_id, len(scan.vertices), len(scan.faces), props,
                    has_vertex_normals=True, has_vertex_texcoords=has_uv)
     params = mi.traverse(mesh)
+    # The mesh's own arrays only: an update() of the BSDF's texture parameter evaluates the
+    # texture's unpadded tensor(), a second float32 copy beside its padded one (8192^2: +0.8 GB).
+    params.keep(["vertex_positions", "faces", "vertex_normals", "vertex_texcoords"])
     params["vertex_positions"] = mi.Float(np.asarray(scan.vertices, np.float32).ravel())
     params["faces"] = mi.UInt32(np.asarray(scan.faces, np.uint32).ravel())
     params["vertex_normals"] = mi.Float(normals.normals.astype(np.float32).ravel())
@@ -154,6 +166,12 @@ def build_scene(scan: Scan, camera: Camera, environment: Environment | None = No
     if sampler not in SAMPLERS:
         raise ValueError(f"sampler {sampler!r} is not one of {', '.join(SAMPLERS)}")
     mi = mitsuba()
+    import drjit as dr
+
+    # A worker drops its previous scan's scene before building the next one; Dr.Jit keeps that
+    # scene's buffers in its allocation cache, which the new scene's differently sized ones do not
+    # reuse (measured under a 16384x8192 HDRI: a second scene peaked at 16.1 GB, 11.9 after a flush).
+    dr.flush_malloc_cache()
     film = {"type": "hdrfilm", "width": camera.width, "height": camera.height, "pixel_format": "rgba",
             # Box filter: each sample lands in its own pixel only, so alpha is the covered fraction.
             "rfilter": {"type": "box"}}
@@ -173,5 +191,12 @@ def build_scene(scan: Scan, camera: Camera, environment: Environment | None = No
                      has_environment=environment is not None,
                      environment_id=environment.hdri_id if environment is not None else None, sampler=sampler)
     rs.params = mi.traverse(rs.mi_scene)
+    # Only what set_camera / set_environment* change: with the texture's parameter among them,
+    # their update() evaluated its unpadded tensor(), a second float32 copy of the texture
+    # (measured on Mitsuba 3.9.1 llvm, 8192^2: +0.8 GB); the renders are the same without it.
+    rs.params.keep([key for key in rs.params.keys() if key.startswith(("sensor.", "env."))])
+    # The texture plugin's set-up temporaries (an 8192^2 texture: 0.27 GB) stay in Dr.Jit's
+    # allocation cache otherwise, beside the texture's padded copy that the first render makes.
+    dr.flush_malloc_cache()
     rs.set_camera(camera)
     return rs

@@ -146,3 +146,127 @@ def test_a_gltf_with_a_cut_or_missing_external_buffer(tmp_path):
     (folder / "model.gltf").write_bytes(files["model.gltf"][:-40])
     with pytest.raises(ScanError, match=r"model\.gltf: malformed glTF: not JSON"):
         load_scan_path(folder)
+
+
+# ---------------------------------------------------------------- counts bounded by bytes (issue 23, item 4)
+
+def _glb(document: dict, blob: bytes = b"") -> bytes:
+    text = json.dumps(document).encode()
+    text += b" " * (-len(text) % 4)
+    blob += b"\0" * (-len(blob) % 4)
+    chunks = struct.pack("<II", len(text), 0x4E4F534A) + text
+    if blob:
+        chunks += struct.pack("<II", len(blob), 0x004E4942) + blob
+    return struct.pack("<III", 0x46546C67, 2, 12 + len(chunks)) + chunks
+
+
+def _triangle(extra_accessors=(), position=None) -> tuple[dict, bytes]:
+    """One byte-backed triangle (3 float32 positions, 3 uint16 indices) plus `extra_accessors`;
+    `position` replaces the POSITION accessor."""
+    positions = struct.pack("<9f", 0, 0, 0, 1, 0, 0, 0, 1, 0)
+    blob = positions + struct.pack("<3H", 0, 1, 2) + b"\0\0"
+    accessors = [position or {"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"},
+                 {"bufferView": 1, "componentType": 5123, "count": 3, "type": "SCALAR"}, *extra_accessors]
+    document = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
+                "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}]}],
+                "buffers": [{"byteLength": len(blob)}],
+                "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": 36},
+                                {"buffer": 0, "byteOffset": 36, "byteLength": 6}],
+                "accessors": accessors}
+    return document, blob
+
+
+def _refused_quickly(path: Path, match: str) -> None:
+    """Loading `path` is a ScanError matching `match` in well under a second, allocating < 8 MB."""
+    import time
+    import tracemalloc
+
+    tracemalloc.start()
+    start = time.perf_counter()
+    try:
+        with pytest.raises(ScanError, match=match):
+            load_scan_path(path)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert time.perf_counter() - start < 0.5
+    assert peak < 8 << 20, f"{peak / 2**20:.1f} MiB allocated"
+
+
+def test_the_680_byte_glb_claiming_1e9_positions_without_a_buffer_view(tmp_path):
+    document, _ = _triangle()
+    # The hostile file of the issue: POSITION has no bufferView (zeros by glTF 2.0) and 1e9 elements.
+    document["accessors"] = [{"componentType": 5126, "count": 10 ** 9, "type": "VEC3"}]
+    document["meshes"][0]["primitives"][0].pop("indices")
+    document.pop("buffers"), document.pop("bufferViews")
+    data = _glb(document)
+    assert len(data) < 1024
+    path = scan_folder(tmp_path, "claim.glb", data) / "claim.glb"
+    _refused_quickly(path, r"claim\.glb.*accessor 0 has no bufferView.*1000000000 elements")
+    # trimesh itself would try: the check runs before it.
+    with pytest.raises(ScanError, match="accessor 0"):
+        check_mesh_file(path)
+
+
+def test_a_buffer_view_less_attribute_is_bounded_by_its_primitives_byte_backed_ones(tmp_path):
+    # A COLOR_0 of zeros (no bufferView) beside 3 byte-backed positions: 3 is fine, 1e8 is not.
+    colour = {"componentType": 5126, "count": 3, "type": "VEC4"}
+    document, blob = _triangle([colour])
+    document["meshes"][0]["primitives"][0]["attributes"]["COLOR_0"] = 2
+    check_mesh_file(scan_folder(tmp_path, "ok.glb", _glb(document, blob)) / "ok.glb")
+    colour["count"] = 10 ** 8
+    path = scan_folder(tmp_path, "colour.glb", _glb(document, blob)) / "colour.glb"
+    _refused_quickly(path, r"accessor 2 has no bufferView.*100000000 elements, more than the 3 of the "
+                           r"byte-backed attributes of mesh 0 primitive 0")
+
+
+def test_a_sparse_accessor_claiming_a_huge_count(tmp_path):
+    # Sparse on a bufferView-less base: one substituted element (index and value byte-backed), but
+    # the accessor claims 1e9 elements, all of which a reader would allocate.
+    document, blob = _triangle()
+    blob += struct.pack("<I", 0) + struct.pack("<3f", 0, 0, 1)
+    document["buffers"][0]["byteLength"] = len(blob)
+    document["bufferViews"] += [{"buffer": 0, "byteOffset": 44, "byteLength": 4},
+                                {"buffer": 0, "byteOffset": 48, "byteLength": 12}]
+    document["accessors"][0] = {"componentType": 5126, "count": 10 ** 9, "type": "VEC3",
+                                "sparse": {"count": 1, "indices": {"bufferView": 2, "componentType": 5125},
+                                           "values": {"bufferView": 3}}}
+    path = scan_folder(tmp_path, "sparse.glb", _glb(document, blob)) / "sparse.glb"
+    _refused_quickly(path, r"sparse\.glb.*accessor 0 has no bufferView.*1000000000 elements")
+    # A sparse count beyond the accessor's, and values that do not fit their bufferView.
+    document["accessors"][0]["count"] = 3
+    document["accessors"][0]["sparse"]["count"] = 2
+    path = scan_folder(tmp_path, "sparse2.glb", _glb(document, blob)) / "sparse2.glb"
+    _refused_quickly(path, r"accessor 0 is sparse: its indices: 2 elements need 8 bytes of bufferView 2, which holds 4")
+
+
+def test_a_huge_count_on_a_short_buffer_view(tmp_path):
+    document, blob = _triangle(position={"bufferView": 0, "componentType": 5126, "count": 10 ** 9, "type": "VEC3"})
+    path = scan_folder(tmp_path, "short.glb", _glb(document, blob)) / "short.glb"
+    _refused_quickly(path, r"short\.glb.*accessor 0: 1000000000 elements need 12000000000 bytes of bufferView 0, "
+                           r"which holds 36")
+    # The same through a byteStride, and in a .gltf with an external buffer.
+    document["accessors"][0]["count"] = 4
+    document["bufferViews"][0]["byteStride"] = 12
+    folder = tmp_path / "strided"
+    folder.mkdir()
+    (folder / "strided.bin").write_bytes(blob)
+    document["buffers"][0]["uri"] = "strided.bin"
+    (folder / "strided.gltf").write_text(json.dumps(document))
+    _refused_quickly(folder / "strided.gltf", r"accessor 0: 4 elements need 48 bytes of bufferView 0, which holds 36")
+
+
+def test_counts_that_are_not_whole_numbers_are_refused(tmp_path):
+    document, blob = _triangle()
+    document["accessors"][1]["count"] = -3
+    path = scan_folder(tmp_path, "negative.glb", _glb(document, blob)) / "negative.glb"
+    _refused_quickly(path, r"accessor 1: count -3 is not a whole number")
+    ply = b"ply\nformat binary_little_endian 1.0\nelement vertex 1e9\nproperty float x\nend_header\n"
+    path = scan_folder(tmp_path, "count.ply", ply) / "count.ply"
+    _refused_quickly(path, r"count\.ply.*element vertex count '1e9' is not a whole number")
+
+
+def test_an_obj_allocates_from_no_declared_count(tmp_path):
+    # OBJ has no counts; a face naming vertex 1e9 is refused against the records the file holds.
+    path = scan_folder(tmp_path, "far.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 1000000000\n") / "far.obj"
+    _refused_quickly(path, r"far\.obj.*line 4: face refers to v 1000000000, the file has 3")
