@@ -19,7 +19,7 @@ from pathlib import Path
 
 from .scan import ScanError
 from .shade import SAMPLERS
-from .execute import RenderError
+from .execute import Interrupted, OutputStopped, RenderError
 from .exr import ExrError
 from .shards import ShardError
 from .jobs import JobError
@@ -33,6 +33,13 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, not {value}")
     return value
+
+
+def _gibibytes(text: str) -> int:
+    value = float(text)
+    if not 0.1 <= value <= 1 << 20:
+        raise argparse.ArgumentTypeError(f"must be a size in GiB of at least 0.1, not {text}")
+    return int(value * (1 << 30))
 
 
 def _open_interval(lo: float, hi: float):
@@ -101,7 +108,7 @@ def _render(args) -> int:
     summary = run_job(job, args.scans, args.hdri, args.out, workers=args.workers,
                       recycle_after_scans=args.recycle_after_scans, ray_address=args.ray,
                       task_index=args.task_index, num_tasks=args.num_tasks, progress=not args.no_progress,
-                      rerender_changed=args.rerender_changed)
+                      rerender_changed=args.rerender_changed, worker_memory=args.worker_memory)
     print(json.dumps({
         "out": str(args.out), "manifest": str(summary.manifest) if summary.manifest else None,
         "examples": summary.examples, "rendered_shards": summary.rendered_shards,
@@ -213,6 +220,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("out/render"))
     p.add_argument("--workers", type=int, default=1,
                    help="local worker processes (each gets cores/workers Dr.Jit threads); 0 = in this process")
+    p.add_argument("--worker-memory", type=_gibibytes, default=None, metavar="GIB",
+                   help="memory each worker may use, GiB: a scan estimated (from its files' headers) to need more "
+                        "fails before it is decoded, and workers are held to it; default: this machine's (or cgroup's) "
+                        "memory less 1/8 of it (0.5-2 GiB) for the job itself, shared by the workers (docs/cli.md)")
     p.add_argument("--recycle-after-scans", type=_positive_int, default=16,
                    help="replace a worker process after this many scans (bounds memory creep)")
     p.add_argument("--ray", metavar="ADDRESS", default=None,
@@ -276,8 +287,18 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "merge-manifests":
             from .manifest import merge_slice_manifests
             print(f"wrote {merge_slice_manifests(args.out)}")
-    except (ScanError, VariantError, JobError, RenderError, ShardError, ExrError, ValueError) as error:
+    except Interrupted as error:
         print(f"dataprep: {error}", file=sys.stderr)
+        return 128 + error.signum
+    except KeyboardInterrupt:      # outside rendering (inventory, HDRI checks, planning; other commands)
+        print("dataprep: interrupted by SIGINT", file=sys.stderr)
+        return 130
+    except (ScanError, VariantError, JobError, RenderError, OutputStopped, ShardError, ExrError, ValueError) as error:
+        print(f"dataprep: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:       # the command's own paths: --out not writable, a missing --job, ...
+        print(f"dataprep: {error.filename or ''}{': ' if error.filename else ''}{error.strerror or error}",
+              file=sys.stderr)
         return 2
     return 0
 

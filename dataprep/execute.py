@@ -11,10 +11,8 @@ same plan, so they produce the same dataset.
 """
 from __future__ import annotations
 
-import concurrent.futures
 import ctypes
 import json
-import multiprocessing
 import os
 import signal
 import time
@@ -24,6 +22,8 @@ from pathlib import Path
 from tqdm import tqdm
 
 from . import manifest as manifests
+from .lock import FolderBusy, hold
+from .pool import Broken, OutputFailed, ShardRun, WorkersCannotStart, run_local
 from .example import software_versions
 from .denoise import check_available
 from .hdri import hdri_id
@@ -32,13 +32,26 @@ from .inputs import (HDRI_CHECKS, HdriCheck, Skipped, changed_inputs, check_hdri
 from .jobs import JobSpec
 from .plan import Plan, make_plan
 from .shards import write_json_atomic
-from .worker import STAGES, finished_record, render_shard
+from .worker import INTERRUPTED, STAGES, OutputError, finished_record, render_shard
 
 JOB_FILE = "job.json"
 
 
 class RenderError(RuntimeError):
     """A job that cannot run as asked (not a per-scan failure, which is recorded instead)."""
+
+
+class Interrupted(RuntimeError):
+    """SIGINT or SIGTERM stopped the job; what was finished is on disk, a re-run resumes."""
+
+    def __init__(self, signum: int, finished: int, total: int, out: Path):
+        self.signum, self.finished, self.total = signum, finished, total
+        super().__init__(f"interrupted by {signal.Signals(signum).name}: {finished} of {total} shards are finished "
+                         f"and kept in {out}; re-run the same command to resume")
+
+
+class OutputStopped(RuntimeError):
+    """Writing into ``--out`` failed (a full disk, a read-only folder): the job stopped at once."""
 
 
 @dataclass
@@ -55,6 +68,7 @@ class Summary:
     seconds: dict = field(default_factory=lambda: {stage: 0.0 for stage in STAGES})
     wall_seconds: float = 0.0
     manifest: Path | None = None
+    worker_memory: int | None = None   # bytes per worker (budget and limit)
 
     @property
     def ok(self) -> bool:
@@ -110,16 +124,25 @@ def _claim(out: Path, plan: Plan) -> None:
     write_json_atomic(path, mine)
 
 
+def _changed_keys(old: dict, new: dict) -> list[str]:
+    keys = []
+    for section in sorted({*old, *new}):
+        a, b = old.get(section), new.get(section)
+        if isinstance(a, dict) and isinstance(b, dict):
+            keys += [f"{section}.{key}" for key in sorted({*a, *b}) if a.get(key) != b.get(key)]
+        elif a != b:
+            keys.append(section)
+    return keys
+
+
 def _plan_difference(theirs: dict, mine: dict) -> str:
+    mine = json.loads(json.dumps(mine))   # compared as JSON values: job.json holds lists where the job has tuples
     if theirs.get("job") != mine["job"]:
-        keys = sorted({k for k in {**theirs.get("job", {}), **mine["job"]}
-                       if theirs.get("job", {}).get(k) != mine["job"].get(k)})
-        return f"the job differs (sections {', '.join(keys)})"
+        return f"the job differs ({', '.join(_changed_keys(theirs.get('job', {}), mine['job']))})"
     parts = []
     for kind in ("scans", "hdris"):
         if kind not in theirs:
-            return "same job; that folder was planned by an older dataprep (before 2026-12-15 hdri = \"cycle\" " \
-                   "used the view index), or its inputs differ"
+            return "same job; that folder was planned by an older dataprep, or its inputs differ"
         added, removed = sorted(set(mine[kind]) - set(theirs[kind])), sorted(set(theirs[kind]) - set(mine[kind]))
         for word, ids in (("added", added), ("gone", removed)):
             if ids:
@@ -130,17 +153,31 @@ def _plan_difference(theirs: dict, mine: dict) -> str:
 
 def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *, workers: int = 1,
             recycle_after_scans: int = 16, ray_address: str | None = None, task_index: int | None = None,
-            num_tasks: int | None = None, progress: bool = True, rerender_changed: bool = False) -> Summary:
+            num_tasks: int | None = None, progress: bool = True, rerender_changed: bool = False,
+            worker_memory: int | None = None) -> Summary:
+    """Render every unfinished shard of the plan (or of one slice) and write the manifest.
+
+    ``worker_memory``: bytes each worker may use (default ``budget.default_worker_memory``): a scan
+    whose estimate exceeds it fails before decoding, and local workers are held to it
+    (RLIMIT_DATA), so an estimate that was wrong ends in that scan's failure, not a dead job.
+    Raises Interrupted (SIGINT, SIGTERM), OutputStopped (writing into ``out`` failed), RenderError."""
+    from .budget import default_worker_memory, format_bytes
     start = time.perf_counter()
     scans_root = Path(scans_root).resolve()
     hdri_root = Path(hdri_root).resolve() if hdri_root else None
     out = Path(out)
+    budget = worker_memory or default_worker_memory(max(1, workers))
     from .variant import mitsuba
     mitsuba()  # an unusable variant is refused here, before any shard is planned or recorded
     try:
         check_available(job.render.denoise)  # likewise a denoiser this machine does not have
     except ValueError as error:
         raise RenderError(str(error)) from error
+    if job.shard_memory_estimate() > budget:   # likewise a job whose every shard would exhaust a worker
+        raise RenderError(f"one shard of this job needs an estimated {format_bytes(job.shard_memory_estimate())} "
+                          f"(image resolution, views and points per shard), over the worker memory budget of "
+                          f"{format_bytes(budget)} (--worker-memory); lower [output] examples_per_shard or "
+                          "[points] counts, or give each worker more memory")
     sources_found, skipped = scan_inventory(scans_root)
     checks = []
     if hdri_root:
@@ -148,7 +185,7 @@ def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *
         skipped += skipped_hdris
         if not candidates:
             raise RenderError(f"{hdri_root}: no .exr or .hdr files (leave out --hdri for a uniform white environment)")
-        checks = check_hdris(candidates, out / HDRI_CHECKS)
+        checks = check_hdris(candidates, out / HDRI_CHECKS, memory_budget=budget)
         if all(c.problem is not None for c in checks):
             first = checks[0]
             raise RenderError(f"{hdri_root}: no usable HDRI: all {len(checks)} refused "
@@ -157,13 +194,34 @@ def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *
     if not plan.shards:
         raise RenderError(f"{scans_root}: no scans found" + (f" ({len(skipped)} entries skipped, e.g. "
                                                              f"{skipped[0].path}: {skipped[0].reason})" if skipped else ""))
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise OutputStopped(f"cannot create {out}: {error.strerror or error}") from error
+    try:
+        with hold(out, task_index, num_tasks):
+            summary = _render_plan(plan, checks, skipped, scans_root, hdri_root, out, workers=workers,
+                                   recycle_after_scans=recycle_after_scans, ray_address=ray_address,
+                                   task_index=task_index, num_tasks=num_tasks, progress=progress,
+                                   rerender_changed=rerender_changed, budget=budget)
+    except FolderBusy as error:
+        raise RenderError(str(error)) from error
+    except OSError as error:         # the job's own files in `out` (job.json, hdri_checks.json, manifest)
+        raise OutputStopped(f"{error.filename or out}: {error.strerror or error}") from error
+    summary.wall_seconds = time.perf_counter() - start
+    return summary
+
+
+def _render_plan(plan: Plan, checks, skipped, scans_root: Path, hdri_root: Path | None, out: Path, *, workers,
+                 recycle_after_scans, ray_address, task_index, num_tasks, progress, rerender_changed,
+                 budget: int) -> Summary:
+    job = plan.job
     _claim(out, plan)
     if checks:
         write_hdri_checks(checks, out / HDRI_CHECKS)
     fingerprint = plan.fingerprint()
     scope = plan.shards if task_index is None else plan.slice(task_index, num_tasks)
-    summary = Summary(skipped_inputs=[asdict(s) for s in skipped])
+    summary = Summary(skipped_inputs=[asdict(s) for s in skipped], worker_memory=budget)
     sources = {s.scan_id: s for s in plan.scans}
     hdri_paths = {hdri_id(p): p for p in plan.hdris}
     records, todo, changed = [], [], {}
@@ -183,19 +241,34 @@ def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *
         raise RenderError(_changed_message(changed))
     summary.rerendered_shards = sorted(changed)
     summary.skipped_shards = len(records)
-    args = (sources, hdri_paths, scans_root, hdri_root, out, fingerprint)
+
+    def args(shard):
+        """What a worker needs for one shard: only its own scans and HDRIs travel with it."""
+        return ({s: sources[s] for s in shard.scan_ids},
+                {h: hdri_paths[h] for h in {t.hdri_id for t in shard.examples} - {None}},
+                scans_root, hdri_root, out, fingerprint, budget)
+
     bar = tqdm(total=sum(len(s.examples) for s in scope), initial=sum(r["count"] for r in records),
                unit="ex", desc=f"render {out.name}", disable=not progress, smoothing=0.1)
     try:
-        for shard, result in _execute(job, todo, args, workers, recycle_after_scans, ray_address):
-            if isinstance(result, BaseException):
-                summary.broken_shards.append({"shard": shard.name, "reason": f"{type(result).__name__}: {result}"})
-                continue
-            records.append(result)
-            summary.rendered_shards += 1
-            for stage, seconds in result["seconds"].items():
-                summary.seconds[stage] += seconds
-            bar.update(len(shard.examples))
+        with _signals_stop_the_job():
+            for shard, result in _execute(job, todo, args, workers, recycle_after_scans, ray_address, budget):
+                if isinstance(result, (Broken, BaseException)):
+                    reason = result.reason if isinstance(result, Broken) else f"{type(result).__name__}: {result}"
+                    summary.broken_shards.append({"shard": shard.name, "reason": reason})
+                    continue
+                records.append(result)
+                summary.rendered_shards += 1
+                for stage, seconds in result["seconds"].items():
+                    summary.seconds[stage] += seconds
+                bar.update(len(shard.examples))
+    except _Stop as stop:
+        raise Interrupted(stop.signum, len(records), len(scope), out) from None
+    except WorkersCannotStart as error:
+        raise RenderError(f"{error}: see the worker's messages above; nothing was recorded for the unfinished shards") from None
+    except (OutputFailed, OutputError) as error:
+        raise OutputStopped(f"{error}; the job stopped at once: {len(records)} of {len(scope)} shards are "
+                            f"finished and kept in {out}; fix that, then re-run the same command to resume") from None
     finally:
         bar.close()
     summary.examples = sum(r["count"] for r in records)
@@ -211,8 +284,46 @@ def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *
                     "records": sorted(records, key=lambda r: r["index"])}
             summary.manifest = out / manifests.slice_manifest_name(task_index, num_tasks)
             write_json_atomic(summary.manifest, data)
-    summary.wall_seconds = time.perf_counter() - start
     return summary
+
+
+class _Stop(BaseException):
+    """Raised in the main thread by SIGINT or SIGTERM while shards render."""
+
+    def __init__(self, signum: int):
+        self.signum = signum
+
+
+class _signals_stop_the_job:
+    """SIGINT and SIGTERM raise _Stop in the main thread while the job renders: the pool kills its
+    workers (they ignore both signals) and what is finished stays on disk. In the in-process
+    executor (--workers 0) INTERRUPTED tells render_shard that the error Mitsuba raised on the way
+    out is the interruption, not the example's failure."""
+
+    def __enter__(self):
+        self.previous = {}
+        if threading_is_main():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self.previous[signum] = signal.signal(signum, self._handler)
+        INTERRUPTED.clear()
+        return self
+
+    def _handler(self, signum, frame):
+        INTERRUPTED.set()
+        raise _Stop(signum)
+
+    def __exit__(self, kind, value, tb):
+        for signum, handler in self.previous.items():
+            signal.signal(signum, handler)
+        if kind is KeyboardInterrupt:          # raised by render_shard after INTERRUPTED was set
+            raise _Stop(signal.SIGINT) from None
+        INTERRUPTED.clear()
+        return False
+
+
+def threading_is_main() -> bool:
+    import threading
+    return threading.current_thread() is threading.main_thread()
 
 
 def _changed_message(changed: dict[str, list[tuple[str, str]]]) -> str:
@@ -227,35 +338,22 @@ def _changed_message(changed: dict[str, list[tuple[str, str]]]) -> str:
             + "\n".join(lines) + more + "\nre-render exactly those shards with --rerender-changed, or restore the files")
 
 
-def _execute(job: JobSpec, shards, args, workers: int, recycle_after_scans: int, ray_address: str | None):
-    """Yield (shard, record or exception) as shards finish, on the chosen executor."""
+def _execute(job: JobSpec, shards, args, workers: int, recycle_after_scans: int, ray_address: str | None,
+             budget: int):
+    """Yield (shard, record, Broken or exception) as shards finish, on the chosen executor."""
     if not shards:
         return
     if ray_address is not None:
         yield from _execute_ray(job, shards, args, ray_address, recycle_after_scans)
         return
-    if workers <= 0:  # in this process: for debugging and profiling
+    if workers <= 0:  # in this process: for debugging and profiling (no memory limit is set)
         for shard in shards:
-            yield shard, render_shard(job, shard, *args)
+            yield shard, render_shard(job, shard, *args(shard))
         return
     cores = os.cpu_count() or 1
     per_child = max(1, recycle_after_scans // job.scans_per_shard)
-    context = multiprocessing.get_context("spawn")  # never fork a process that holds Dr.Jit state
-    # Workers are recycled by giving each batch of shards a fresh pool, not by max_tasks_per_child:
-    # on Python 3.11-3.13 a pool whose worker exits at that limit stops scheduling the queued
-    # shards and the job hangs for ever (CPython gh-115634; found by experiments/fault_injection.py
-    # with 38 shards, 2 workers, 16 per child). A process renders at most `batch` shards, at most
-    # `workers` times the recycling setting, and a dead worker breaks only its batch.
-    batch = workers * per_child
-    for start in range(0, len(shards), batch):
-        with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
-                                                    initargs=(max(1, cores // workers),)) as pool:
-            futures = {pool.submit(render_shard, job, shard, *args): shard for shard in shards[start:start + batch]}
-            for future in concurrent.futures.as_completed(futures):
-                try:
-                    yield futures[future], future.result()
-                except Exception as error:  # noqa: BLE001 - a dead worker breaks the batch's unfinished shards;
-                    yield futures[future], error  # they get no record, so a re-run renders them again
+    runs = [ShardRun(shard, args(shard)) for shard in shards]
+    yield from run_local(job, runs, workers, per_child, max(1, cores // workers), budget)
 
 
 def _execute_ray(job: JobSpec, shards, args, address: str, recycle_after_scans: int):
@@ -272,7 +370,7 @@ def _execute_ray(job: JobSpec, shards, args, address: str, recycle_after_scans: 
         except ConnectionError as error:
             raise RenderError(f"cannot connect to a Ray cluster at {address!r}: {error}") from error
     remote = ray.remote(max_calls=max(1, recycle_after_scans // job.scans_per_shard))(_ray_shard)
-    pending = {remote.remote(job, shard, *args): shard for shard in shards}
+    pending = {remote.remote(job, shard, *args(shard)): shard for shard in shards}
     while pending:
         done, _ = ray.wait(list(pending), num_returns=1)
         shard = pending.pop(done[0])

@@ -7,7 +7,7 @@ file, an empty folder, a folder without a mesh, an unsupported format such as ``
 ``.zip``). Skips and HDRI failures go into the manifest (``inputs.skipped``, ``failures``) and the
 summary, so an interrupted download is visible instead of silently missing.
 
-HDRIs are validated once, before planning, by decoding them (``hdri.load_environment``: finite,
+HDRIs are validated once, before planning, by decoding them (``hdri.check_environment``: finite,
 2:1, non-negative, not black): a broken map then costs only itself, and the plan (and its
 fingerprint) depends on the usable maps alone. Maps with NaN or infinite pixels are refused, not
 repaired: a map with them is a broken file, and clamping would change its light silently.
@@ -17,10 +17,11 @@ Decoding 500 maps takes minutes, so the results are kept in the output folder
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from .hdri import HDRI_SUFFIXES, hdri_id, load_environment
+from .hdri import HDRI_SUFFIXES, check_environment, hdri_id
 from .scan import ScanError
 from .scans import MESH_EXTS, SIDECAR, discover_scans, ScanSource
 from .shards import file_sha256, write_json_atomic
@@ -28,6 +29,33 @@ from .shards import file_sha256, write_json_atomic
 HDRI_CHECKS = "hdri_checks.json"
 ARCHIVES = (".zip", ".tar", ".gz", ".tgz", ".bz2", ".xz", ".7z", ".rar")
 OTHER_MESH_FORMATS = (".fbx", ".blend", ".dae", ".abc", ".usd", ".usda", ".usdz", ".stl", ".off", ".3ds", ".max", ".c4d")
+
+
+# Folders are searched this deep below a scan folder or the HDRI root: deeper than any scan or HDRI
+# collection's layout, and far from the recursion limit that a recursive walk (Path.rglob and
+# os.walk on Python 3.11) hits at ~1,000 levels, which stopped the whole job.
+MAX_DEPTH = 16
+
+
+def walk_files(root: Path, max_depth: int = MAX_DEPTH) -> tuple[list[Path], list[Path]]:
+    """(files, folders not searched because they lie deeper than ``max_depth``) under ``root``,
+    sorted; iterative, and symlinked folders inside are not followed (as Path.rglob)."""
+    files, too_deep, stack = [], [], [(Path(root), 0)]
+    while stack:
+        folder, depth = stack.pop()
+        try:
+            entries = list(os.scandir(folder))
+        except OSError:
+            continue                       # unreadable folder: its files cannot be used either
+        for entry in entries:
+            if entry.is_dir(follow_symlinks=False):
+                if depth + 1 > max_depth:
+                    too_deep.append(Path(entry.path))
+                else:
+                    stack.append((Path(entry.path), depth + 1))
+            elif entry.is_file():
+                files.append(Path(entry.path))
+    return sorted(files), sorted(too_deep)
 
 
 @dataclass(frozen=True)
@@ -48,6 +76,7 @@ class HdriCheck:
     mtime_ns: int
     sha256: str
     problem: str | None    # None: usable
+    over_budget: bool = False   # refused by its header's estimate against the memory budget, not decoded
 
     def key(self, root: Path) -> str:
         return str(self.path.relative_to(root))
@@ -60,7 +89,9 @@ def _skip_reason_for_scan_entry(entry: Path) -> str:
     if entry.name.startswith("__"):
         return "archive metadata folder (such as __MACOSX)"
     if entry.is_dir():
-        files = [p for p in entry.rglob("*") if p.is_file()]
+        files, too_deep = walk_files(entry)
+        if not files and too_deep:
+            return f"no mesh file within {MAX_DEPTH} folder levels (a deeper tree is not searched)"
         if not files:
             return "empty folder (an interrupted download?)"
         nested = sorted(p for p in files if p.suffix.lower() in MESH_EXTS)
@@ -95,7 +126,10 @@ def hdri_inventory(root: Path) -> tuple[list[Path], list[Skipped]]:
     if not root.is_dir():
         raise ScanError(root, "HDRI folder does not exist")
     hdris, skipped = [], []
-    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+    files, too_deep = walk_files(root)
+    skipped += [Skipped("hdri", str(folder.relative_to(root)), f"folder deeper than {MAX_DEPTH} levels: not searched")
+                for folder in too_deep]
+    for path in files:
         relative = path.relative_to(root)
         if any(part.startswith(".") for part in relative.parts):
             skipped.append(Skipped("hdri", str(relative), "hidden"))
@@ -111,9 +145,12 @@ def _stat(path: Path) -> tuple[int, int]:
     return status.st_size, status.st_mtime_ns
 
 
-def check_hdris(paths: list[Path], cache_file: Path | None = None) -> list[HdriCheck]:
+def check_hdris(paths: list[Path], cache_file: Path | None = None, memory_budget: int | None = None) -> list[HdriCheck]:
     """Decode every HDRI once (reusing `cache_file`'s verdicts for files of the same size and
-    mtime); a usable map has ``problem`` None."""
+    mtime); a usable map has ``problem`` None. With ``memory_budget`` (bytes), a map whose decoding
+    is estimated from its header to need more is refused without being decoded (a verdict that
+    depends on the budget, so it is not cached)."""
+    from .budget import check_hdri
     cached = {}
     if cache_file is not None and cache_file.is_file():
         try:
@@ -124,22 +161,33 @@ def check_hdris(paths: list[Path], cache_file: Path | None = None) -> list[HdriC
     for path in paths:
         size, mtime = _stat(path)
         old = cached.get(str(path.resolve()))
-        if old and old.get("size") == size and old.get("mtime_ns") == mtime:
+        same = bool(old) and old.get("size") == size and old.get("mtime_ns") == mtime
+        if memory_budget:
+            try:
+                check_hdri(path, memory_budget)
+            except ScanError as error:
+                sha = old["sha256"] if same else file_sha256(path)
+                checks.append(HdriCheck(path, size, mtime, sha, error.reason, over_budget=True))
+                continue
+        if same:
             checks.append(HdriCheck(path, size, mtime, old["sha256"], old["problem"]))
             continue
         try:
-            load_environment(path)
+            check_environment(path)      # streamed: a chunk of rows in memory, not the map
             problem = None
         except ScanError as error:
             problem = error.reason
+        except MemoryError:
+            problem = "out of memory while decoding it (its header promised less; a corrupt file?)"
         checks.append(HdriCheck(path, size, mtime, file_sha256(path), problem))
     return checks
 
 
 def write_hdri_checks(checks: list[HdriCheck], cache_file: Path) -> None:
     """Keyed by absolute path: a cache never vouches for a file it did not see."""
-    write_json_atomic(cache_file, {str(c.path.resolve()): {k: v for k, v in asdict(c).items() if k != "path"}
-                                   for c in checks})
+    write_json_atomic(cache_file, {str(c.path.resolve()): {k: v for k, v in asdict(c).items()
+                                                           if k not in ("path", "over_budget")}
+                                   for c in checks if not c.over_budget})
 
 
 def hdri_failure(check: HdriCheck, root: Path) -> dict:
@@ -156,7 +204,7 @@ def scan_files(source: ScanSource, scans_root: Path) -> list[Path]:
     root = Path(scans_root)
     if source.folder.resolve() == root.resolve():
         return sorted(p for p in source.folder.iterdir() if p.is_file() and p.name.startswith(source.texture_prefix))
-    return sorted(p for p in source.folder.rglob("*") if p.is_file())
+    return walk_files(source.folder)[0]
 
 
 _HASHED: dict[tuple[str, int, int], str] = {}   # (path, size, mtime_ns) -> sha256, per process

@@ -15,9 +15,11 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from .denoise import DENOISERS, QUALITIES, DenoiseSettings, check_request, check_resolution
 from .points import PointSettings
-from .schema import LOSSLESS_COMPRESSIONS
+from .schema import LAYERS, LOSSLESS_COMPRESSIONS, OPTIONAL_LAYERS
 from .shade import DEFAULT_SAMPLER, SAMPLERS, check_sampler
 
 
@@ -103,6 +105,21 @@ class JobSpec:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def shard_memory_estimate(self) -> int:
+        """Bytes one worker holds for this job's shards beyond what its scans cost: the examples of
+        a shard are kept encoded until the shard is written, and a few more are being rendered
+        (float32 layers) and sampled. Encoded sizes are taken as a quarter of the uncompressed EXR
+        and 24 bytes per point (paper_512 measured: 1.7 MB per example, 15% of its uncompressed
+        EXR, and ~20 bytes per point), so a job is refused only when it cannot fit; a shard that
+        still outgrows its worker fails scan by scan under the worker's memory limit."""
+        pixels = self.image.resolution ** 2
+        layers = LAYERS + OPTIONAL_LAYERS
+        stored = pixels * sum(len(l.channels) * np.dtype(l.dtype).itemsize for l in layers) // 4
+        rendering = pixels * sum(len(l.channels) for l in layers) * 4
+        points = self.points.surface + self.points.near
+        per_shard = self.scans_per_shard * self.camera.views_per_scan
+        return per_shard * (stored + 24 * points) + 4 * (rendering + 200 * points)
+
     def fingerprint(self) -> str:
         """sha256 of the canonical JSON of every field (defaults included), except the keys added
         after datasets existed (ADDED_LATER) while they hold their defaults: such a job renders
@@ -135,6 +152,11 @@ CHOICES = {
 }
 POSITIVE = {("image", "resolution"), ("camera", "views_per_scan"), ("render", "spp"), ("render", "max_depth"),
             ("camera", "margin"), ("output", "examples_per_shard")}
+# Upper bounds where a larger value would exhaust memory or time long before it made sense: a shard's
+# examples are held in memory until it is written, and one scan's views all go into one shard.
+UPPER = {("image", "resolution"): 8192, ("camera", "views_per_scan"): 4096, ("render", "spp"): 1 << 16,
+         ("render", "max_depth"): 1024, ("output", "examples_per_shard"): 100_000,
+         ("points", "surface"): 10_000_000, ("points", "near_per_sigma"): 10_000_000, ("points", "uniform"): 10_000_000}
 NON_NEGATIVE = {("camera", "yaw_span_deg"), ("camera", "yaw_jitter_deg"), ("camera", "pitch_jitter_deg"), ("camera", "roll_jitter_deg"),
                 ("lighting", "ev_jitter"), ("scans", "max_faces"), ("scans", "target_height_m")}
 
@@ -194,6 +216,8 @@ def _section(path, name: str, cls, values: dict):
             raise JobError(path, where, f"must be positive, got {value!r}")
         if (name, key) in NON_NEGATIVE and any(v < 0 for v in numbers):
             raise JobError(path, where, f"must not be negative, got {value!r}")
+        if (name, key) in UPPER and any(v > UPPER[name, key] for v in numbers):
+            raise JobError(path, where, f"must be at most {UPPER[name, key]:,}, got {value!r}")
         kwargs[key] = converted
     try:
         spec = cls(**kwargs)

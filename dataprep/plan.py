@@ -10,6 +10,8 @@ HDRIs 0-7; a plan made by that rule has another fingerprint and its output folde
 """
 from __future__ import annotations
 
+import dataclasses
+import functools
 import hashlib
 import json
 from dataclasses import asdict, dataclass
@@ -69,13 +71,30 @@ class Plan:
     def num_examples(self) -> int:
         return sum(len(s.examples) for s in self.shards)
 
+    @functools.cached_property
+    def fingerprint_value(self) -> str:
+        return self._fingerprint()
+
     def fingerprint(self) -> str:
         """sha256 of the job and every planned example: equal plans give equal datasets."""
-        payload = {"job": self.job.fingerprint(), "hdris": [hdri_id(p) for p in self.hdris],
-                   "shards": [[s.name, [asdict(e) for e in s.examples]] for s in self.shards]}
+        return self.fingerprint_value
+
+    def _fingerprint(self) -> str:
+        # The sha256 of json.dumps({"cycle"?, "hdris", "job", "shards"}, sort_keys=True), fed one
+        # shard at a time (the same bytes as one dumps of the whole payload, which at 448k examples
+        # took 38 s, mostly in dataclasses.asdict, and a 0.2 GB string).
+        digest = hashlib.sha256()
+        head = {"job": self.job.fingerprint(), "hdris": [hdri_id(p) for p in self.hdris]}
         if self.job.lighting.hdri == "cycle":   # the rule changed (module docstring): no old plan matches
-            payload["cycle"] = "global example order"
-        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+            head["cycle"] = "global example order"
+        digest.update(json.dumps(head, sort_keys=True)[:-1].encode())
+        digest.update(b', "shards": [')
+        names = [f.name for f in dataclasses.fields(ExampleTask)]
+        for i, shard in enumerate(self.shards):
+            examples = [{name: getattr(e, name) for name in names} for e in shard.examples]
+            digest.update(((", " if i else "") + json.dumps([shard.name, examples], sort_keys=True)).encode())
+        digest.update(b"]}")
+        return digest.hexdigest()
 
     def slice(self, task_index: int, num_tasks: int) -> tuple[ShardTask, ...]:
         """The shards of one slice of a batch array: shard i belongs to slice i mod num_tasks."""
@@ -87,18 +106,25 @@ class Plan:
 def plan_example(job: JobSpec, scan_id: str, view_index: int, hdri_ids: list[str], example_index: int) -> ExampleTask:
     """Example `view_index` of scan `scan_id`, number `example_index` in the job's global order."""
     seed = example_seed(job.seed, scan_id, view_index)
-    rng = np.random.default_rng(seed)
+    # Seven uniform numbers in [0, 1), drawn in one call (seven rng.uniform calls cost 70 us per
+    # example: 31 s of a 448k-example plan). low + (high - low) * u is exactly what
+    # Generator.uniform(low, high) computes from the same double, so the values are unchanged.
+    u = np.random.default_rng(seed).random(7).tolist()
     cam, light = job.camera, job.lighting
-    # Draw every value in a fixed order, whether or not it is used (a zero-width uniform still
-    # consumes its draw), so that changing one option does not reshuffle the others.
-    yaw = cam.yaw_span_deg * view_index / cam.views_per_scan + float(rng.uniform(-cam.yaw_jitter_deg, cam.yaw_jitter_deg))
-    pitch = cam.pitch_deg + float(rng.uniform(-cam.pitch_jitter_deg, cam.pitch_jitter_deg))
-    roll = float(rng.uniform(-cam.roll_jitter_deg, cam.roll_jitter_deg)) + 0.0
-    fov = float(rng.uniform(*cam.fov_deg))
-    # One uniform draw whatever the number of HDRIs (rng.integers(1) would consume none).
-    pick = min(int(rng.uniform() * len(hdri_ids)), max(0, len(hdri_ids) - 1))
-    rotation = float(rng.uniform(0.0, 360.0))
-    ev = light.ev + float(rng.uniform(-light.ev_jitter, light.ev_jitter))
+
+    def uniform(k: int, low: float, high: float) -> float:
+        return low + (high - low) * u[k]
+
+    # Every value has its own draw, used or not (a zero-width uniform still consumes its draw), so
+    # that changing one option does not reshuffle the others.
+    yaw = cam.yaw_span_deg * view_index / cam.views_per_scan + uniform(0, -cam.yaw_jitter_deg, cam.yaw_jitter_deg)
+    pitch = cam.pitch_deg + uniform(1, -cam.pitch_jitter_deg, cam.pitch_jitter_deg)
+    roll = uniform(2, -cam.roll_jitter_deg, cam.roll_jitter_deg) + 0.0
+    fov = uniform(3, *cam.fov_deg)
+    # One draw whatever the number of HDRIs (rng.integers(1) would consume none).
+    pick = min(int(u[4] * len(hdri_ids)), max(0, len(hdri_ids) - 1))
+    rotation = uniform(5, 0.0, 360.0)
+    ev = light.ev + uniform(6, -light.ev_jitter, light.ev_jitter)
     if light.rotation == "fixed":
         rotation = light.rotation_deg
     hdri = None

@@ -10,6 +10,8 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import json
+import resource
+import threading
 import traceback
 from dataclasses import asdict
 from pathlib import Path
@@ -37,6 +39,21 @@ STAGES = {"load": ("load",), "rgb": ("shaded_rgb", "denoise"), "geometry": ("geo
           "points": ("points",), "write": ("encode", "write")}
 
 
+class OutputError(RuntimeError):
+    """Writing into the output folder failed (no space, read-only, I/O error): the job stops, since
+    every later shard would fail the same way after being rendered."""
+
+
+# Set by the in-process executor's signal handler (--workers 0): a KeyboardInterrupt raised inside
+# Mitsuba reaches Python wrapped in a RuntimeError, which must not be recorded as the example's failure.
+INTERRUPTED = threading.Event()
+
+
+def _stop_if_interrupted() -> None:
+    if INTERRUPTED.is_set():
+        raise KeyboardInterrupt
+
+
 def record_path(out: Path, shard_name: str) -> Path:
     return Path(out) / RECORDS_DIR / (shard_name.removesuffix(".tar") + ".json")
 
@@ -58,16 +75,21 @@ def finished_record(out: Path, shard: ShardTask, plan_fingerprint: str) -> dict 
 
 def _failure(source: ScanSource | None, path, error: BaseException, keys) -> dict:
     reason = error.reason if isinstance(error, ScanError) else f"{type(error).__name__}: {error}"
+    if isinstance(error, MemoryError):
+        reason = f"out of memory under the worker memory limit (--worker-memory): {reason}"
     return {"scan_id": source.scan_id if source else None, "path": str(path), "reason": reason,
             "examples": list(keys),
             "traceback": "".join(traceback.format_exception(type(error), error, error.__traceback__))}
 
 
 class _HdriCache:
-    """HDRIs loaded once per shard; a broken one fails only the examples that use it."""
+    """HDRIs loaded for a shard, the most recently used kept up to ``max_bytes`` of radiance (a shard
+    of paper_512 draws ~180 of 500 maps: kept all, 4k maps would hold 18 GB); a broken one fails
+    only the examples that use it (its error is remembered, it costs no memory)."""
 
-    def __init__(self, hdris: dict[str, Path]):
-        self.paths, self.loaded = hdris, {}
+    def __init__(self, hdris: dict[str, Path], max_bytes: int):
+        self.paths, self.max_bytes = hdris, max_bytes
+        self.loaded: collections.OrderedDict[str, Environment | ScanError] = collections.OrderedDict()
 
     def get(self, hdri_id: str | None) -> Environment | None:
         if hdri_id is None:
@@ -77,10 +99,22 @@ class _HdriCache:
                 self.loaded[hdri_id] = load_environment(self.paths[hdri_id])
             except ScanError as error:
                 self.loaded[hdri_id] = error
+        self.loaded.move_to_end(hdri_id)
+        while sum(v.radiance.nbytes for v in self.loaded.values() if isinstance(v, Environment)) > self.max_bytes:
+            oldest = next(k for k, v in self.loaded.items() if isinstance(v, Environment))
+            if oldest == hdri_id:
+                break                       # the one in use always stays
+            del self.loaded[oldest]
         value = self.loaded[hdri_id]
         if isinstance(value, ScanError):
             raise value
         return value
+
+
+# HDRI radiance a shard keeps loaded, as a share of the worker's memory budget (the rest is the
+# scan's, and the renderer's own copy of the map in use).
+HDRI_CACHE_SHARE = 0.25
+HDRI_CACHE_DEFAULT = 1 << 30      # without a budget (--workers 0 through the API)
 
 
 def _camera(job: JobSpec, centre, radius: float, task: ExampleTask):
@@ -102,8 +136,15 @@ MAX_UNFINISHED = 2
 
 
 def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource], hdris: dict[str, Path],
-                 scans_root: Path, hdri_root: Path | None, out: Path, plan_fingerprint: str) -> dict:
+                 scans_root: Path, hdri_root: Path | None, out: Path, plan_fingerprint: str,
+                 memory_budget: int | None = None, *, progress=None, failed: dict[str, str] | None = None) -> dict:
     """Render, write and record one shard; returns its record (also written to records/).
+
+    ``memory_budget`` (bytes): a scan whose estimated need (``budget.check_scan``, from its files'
+    headers) exceeds it fails before it is decoded. ``progress(scan_id, view_index, estimate)`` is
+    called before each scan's load and each view (the pool's worker tells its parent, so that a
+    death can be charged to its scan). ``failed``: scans already known to kill a worker (scan id ->
+    reason), recorded as failures without being loaded. Writing errors raise ``OutputError``.
 
     Rendering (Mitsuba: geometry maps and the shaded RGB) runs on this thread; each rendered
     example's point samples and encoding (numpy, libigl, zlib, OpenEXR: all release the GIL) run
@@ -113,10 +154,14 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
     order.
     """
     out = Path(out)
-    (out / RECORDS_DIR).mkdir(parents=True, exist_ok=True)
-    shards.remove_partials(out, shard.name)
+    failed = failed or {}
+    try:
+        (out / RECORDS_DIR).mkdir(parents=True, exist_ok=True)
+        shards.remove_partials(out, shard.name)
+    except OSError as error:
+        raise OutputError(_output_problem(error, out)) from error
     timings, members, failures, checksums, warnings = Timings(), {}, [], {}, []
-    cache = _HdriCache(hdris)
+    cache = _HdriCache(hdris, int(memory_budget * HDRI_CACHE_SHARE) if memory_budget else HDRI_CACHE_DEFAULT)
     job_fingerprint = job.fingerprint()
     unfinished = collections.deque()  # (task, source, Future) in task order
 
@@ -126,6 +171,7 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
             try:
                 members[task.key] = future.result()
             except Exception as error:  # noqa: BLE001
+                _stop_if_interrupted()
                 where = error.path if isinstance(error, ScanError) else source.mesh  # the HDRI or the scan
                 failures.append(_failure(source, where, error, [task.key]))
 
@@ -134,15 +180,25 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
         for scan_id in shard.scan_ids:
             source = sources[scan_id]
             tasks = [t for t in shard.examples if t.scan_id == scan_id]
+            # One scan's work at a time (its last examples' points included): a worker that dies
+            # is then always inside the scan it last reported.
+            collect(0)
             try:
                 # Recorded for every scan, failed ones too: a resume notices a changed (or fixed) file.
                 checksums[scan_id] = scan_file_records(source, Path(scans_root))
+                if scan_id in failed:
+                    raise ScanError(source.mesh or source.folder, failed[scan_id])
+                estimate = _check_budget(source, job, memory_budget,
+                                         sorted({hdris[t.hdri_id] for t in tasks if t.hdri_id is not None}))
+                if progress is not None:
+                    progress(scan_id, None, estimate)
                 scan = timings.measure("load", _prepare, job, source)
                 warnings += [{"scan_id": scan_id, "path": _relative(scan.source, scans_root), "warning": note}
                              for note in scan.notes if note.startswith(WARNING)]
                 # Once per scan, for the scene and every view's points alike.
                 normals = timings.measure("load", shading_normals, scan.vertices, scan.faces)
             except Exception as error:  # noqa: BLE001 - any failure of one scan is recorded, not fatal
+                _stop_if_interrupted()
                 collect(0)  # keeps failures in task order
                 failures.append(_failure(source, source.mesh or source.folder, error, [t.key for t in tasks]))
                 continue
@@ -150,6 +206,8 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
             sampler = finisher.submit(timings.measure, "points", PointSampler, scan, normals)
             scene = None
             for task in tasks:
+                if progress is not None:
+                    progress(scan_id, task.view_index, estimate)
                 try:
                     environment = cache.get(task.hdri_id)
                     camera = _camera(job, centre, radius, task)
@@ -171,22 +229,56 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
                         meta["hdri"]["source"] = _relative(meta["hdri"]["source"], hdri_root)
                     future = finisher.submit(_finish, sampler, camera, task.seed, layers, meta, job, timings)
                 except Exception as error:  # noqa: BLE001
+                    _stop_if_interrupted()
                     future = concurrent.futures.Future()
                     future.set_exception(error)
                 unfinished.append((task, source, future))
                 collect(MAX_UNFINISHED)
         collect(0)
+    if progress is not None:
+        progress(None, None, None)
     tar = out / shard.name
-    sha, size = timings.measure("write", shards.write_shard, tar, members)
+    try:
+        sha, size = timings.measure("write", shards.write_shard, tar, members)
+    except OSError as error:
+        raise OutputError(_output_problem(error, tar)) from error
+    except Exception as error:  # noqa: BLE001 - members the tar format refuses cost their scans, not the job
+        reason = RuntimeError(f"cannot write shard {shard.name}: {type(error).__name__}: {error}")
+        scan_of = {t.key: t.scan_id for t in shard.examples}
+        lost = collections.defaultdict(list)
+        for key in sorted(members):
+            lost[scan_of[key]].append(key)
+        failures += [_failure(sources[s], sources[s].mesh or sources[s].folder, reason, keys) for s, keys in lost.items()]
+        members = {}
+        sha, size = shards.write_shard(tar, members)
     record = {"shard": shard.name, "index": shard.index, "plan_fingerprint": plan_fingerprint,
               "examples": sorted(members), "count": len(members), "sha256": sha, "bytes": size,
               "failures": failures, "warnings": warnings, "inputs": checksums,
               "hdris": {h: file_record(hdris[h]) for h in sorted({t.hdri_id for t in shard.examples} - {None})
                         if Path(hdris[h]).is_file()},
               "seconds": {stage: sum(timings.seconds.get(p, 0.0) for p in passes) for stage, passes in STAGES.items()},
-              "passes": dict(timings.seconds)}
-    shards.write_json_atomic(record_path(out, shard.name), record)
+              "passes": dict(timings.seconds),
+              # The process's peak so far (Linux: KiB); for the memory figures of docs/reliability.md.
+              "worker_peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
+    try:
+        shards.write_json_atomic(record_path(out, shard.name), record)
+    except OSError as error:
+        raise OutputError(_output_problem(error, record_path(out, shard.name))) from error
     return record
+
+
+def _output_problem(error: OSError, path: Path) -> str:
+    return f"cannot write {error.filename or path}: {error.strerror or error}"
+
+
+def _check_budget(source: ScanSource, job: JobSpec, memory_budget: int | None, hdris: list[Path]) -> int | None:
+    """The scan's estimated need in bytes, rendered under the largest of its HDRIs (ScanError when
+    over the budget); None without a budget."""
+    if not memory_budget:
+        return None
+    from .budget import check_scan, hdri_estimate
+    lighting = max((hdri_estimate(p) for p in hdris), key=lambda e: e.bytes, default=None)
+    return check_scan(source, job, memory_budget, extra=lighting).bytes
 
 
 def _finish(sampler, camera, seed: int, layers: dict, meta: dict, job: JobSpec, timings: Timings) -> dict[str, bytes]:

@@ -261,7 +261,8 @@ def test_render_writes_shard_records_job_and_manifest_and_exits_0(rendered):
     assert summary["examples"] == 2 and summary["rendered_shards"] == 1 and summary["skipped_shards"] == 0
     assert summary["failures"] == 0 and summary["broken_shards"] == []
     assert set(summary["seconds_per_stage"]) == {"load", "rgb", "geometry", "points", "write"}
-    assert sorted(p.name for p in out.iterdir()) == ["hdri_checks.json", "job.json", "manifest.json", "records", "shard-000000.tar"]
+    assert sorted(p.name for p in out.iterdir()) == [".dataprep.lock", "hdri_checks.json", "job.json", "manifest.json",
+                                                     "records", "shard-000000.tar"]
     assert [p.name for p in (out / "records").iterdir()] == ["shard-000000.json"]
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["num_examples"] == 2
