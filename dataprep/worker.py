@@ -200,7 +200,9 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
             except Exception as error:  # noqa: BLE001 - any failure of one scan is recorded, not fatal
                 _stop_if_interrupted()
                 collect(0)  # keeps failures in task order
-                failures.append(_failure(source, source.mesh or source.folder, error, [t.key for t in tasks]))
+                # The file at fault: the mesh, or the texture, MTL or sidecar the ScanError names.
+                where = error.path if isinstance(error, ScanError) else source.mesh or source.folder
+                failures.append(_failure(source, where, error, [t.key for t in tasks]))
                 continue
             centre, radius = bounding_sphere(scan.vertices)
             sampler = finisher.submit(timings.measure, "points", PointSampler, scan, normals)

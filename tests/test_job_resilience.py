@@ -276,36 +276,15 @@ def test_a_full_disk_stops_the_job_at_once_and_the_resume_after_freeing_space_is
 
 # ------------------------------------------------------------------------- inventory and planning
 
-def _deep(root: Path, levels: int) -> None:
-    """A chain of `levels` nested folders (made level by level: one path would pass PATH_MAX)."""
-    fd = os.open(root, os.O_RDONLY)
-    try:
-        for _ in range(levels):
-            os.mkdir("d", dir_fd=fd)
-            inner = os.open("d", os.O_RDONLY, dir_fd=fd)
-            os.close(fd)
-            fd = inner
-        with open(os.open("deep.exr", os.O_WRONLY | os.O_CREAT, dir_fd=fd), "w") as f:
-            f.write("not reached")
-    finally:
-        os.close(fd)
-
-
-def _remove_deep(root: Path) -> None:
-    """rm -rf: shutil.rmtree (and so pytest's clean-up of tmp_path) recurses and fails at ~1,000 levels."""
-    subprocess.run(["rm", "-rf", str(root)], check=True)
-
-
 @pytest.fixture
 def deep_inputs(tmp_path):
+    from experiments.bad_inputs import remove_deep_tree, write_deep_tree
     scans, hdri = _inputs(tmp_path, 1)
-    (scans / "deep").mkdir()
-    _deep(scans / "deep", 1200)
-    (hdri / "deep").mkdir()
-    _deep(hdri / "deep", 1200)
+    write_deep_tree(scans / "deep", 1200, leaf="deep.obj")
+    write_deep_tree(hdri / "deep", 1200, leaf="deep.exr")
     yield scans, hdri
-    _remove_deep(scans / "deep")
-    _remove_deep(hdri / "deep")
+    remove_deep_tree(scans / "deep")
+    remove_deep_tree(hdri / "deep")
 
 
 def test_a_very_deep_folder_tree_is_skipped_with_a_reason(deep_inputs, tmp_path):
