@@ -1,9 +1,13 @@
 """Check a rendered dataset folder against its manifest and against docs/format.md.
 
 ``verify_dataset(out)`` reads ``out/manifest.json`` and every shard it lists, and returns a
-:class:`VerifyReport`. It never raises on bad data: every unreadable, mismatched or
-out-of-range thing becomes one line of ``report.problems``. numpy + OpenEXR + the standard
-library only, like the readers in shards.py.
+:class:`VerifyReport`. It never raises on bad data, whatever the bytes: every unreadable,
+mismatched or out-of-range thing becomes one line of ``report.problems``, and any exception
+while reading one shard or member becomes a problem naming that shard or member (with the
+exception's type). Shards are read with the bounded readers of shards.py (member and npz sizes,
+JSON depth, EXR data windows; the manifest's recorded size bounds its shard), so no file can make
+it allocate more than their documented maxima. numpy + OpenEXR + the standard library only, like
+the readers in shards.py.
 
 Message format: ``"<file>: <what is wrong>"`` or, for one example, ``"<file>: <key>: <what>"``,
 where ``<file>`` is the name relative to the dataset folder (``manifest.json``,
@@ -21,7 +25,9 @@ Problems (``report.ok`` is False):
   ``*.tar`` would take it in);
 - an example that does not decode, lacks a schema layer, has the wrong resolution (the job's
   ``image.resolution``), wrong ``schema_version``/``example_id``/camera size/job fingerprint in
-  its JSON, wrong or missing point arrays, or any value outside docs/format.md (see
+  its JSON, a camera that ``shards.camera_problems`` refuses (NaN or inf in ``K`` or
+  ``cam_to_world``, a non-rigid ``cam_to_world``, non-positive focal lengths: what the model's
+  loader refuses), wrong or missing point arrays, or any value outside docs/format.md (see
   :func:`check_layers` and :func:`check_points`); a raw ``rgb_noisy`` layer or a
   ``render.denoise`` record where the manifest's job does not ask for one, or none where it does;
 
@@ -43,7 +49,8 @@ from .exr import ExrError, decode_example
 from .manifest import MANIFEST
 from .points import POINT_ARRAYS
 from .schema import LAYERS, OBSERVATION_LAYERS, OPTIONAL_LAYERS, SCHEMA_VERSION
-from .shards import ShardError, decode_npz, file_sha256, iter_members, EXTENSIONS
+from .shards import (EXTENSIONS, ShardError, camera_problems, check_exr_size, decode_json, decode_npz, file_sha256,
+                     iter_members)
 
 NORMAL_TOLERANCE = 1e-2        # |n| - 1 for half-precision normal maps
 POINT_NORMAL_TOLERANCE = 1e-3  # |n| - 1 for float32 point normals
@@ -212,6 +219,8 @@ def check_meta(key: str, meta, resolution: int | None, job_fingerprint: str | No
                             f"the job's image.resolution is {resolution}")
     elif not isinstance(camera, dict):
         problems.append("JSON has no camera")
+    if isinstance(camera, dict):
+        problems.extend(f"JSON {p}" for p in camera_problems(camera))
     if job_fingerprint is not None and meta.get("job_fingerprint") != job_fingerprint:
         problems.append(f"JSON job_fingerprint {str(meta.get('job_fingerprint'))[:12]} is not the manifest's "
                         f"{job_fingerprint[:12]}")
@@ -258,8 +267,9 @@ def _check_example(ctx: _Context, name: str, key: str, members: dict[str, bytes]
         report.problems.append(f"{where}: lacks members {[f'{key}.{e}' for e in missing]}")
     if "exr" in members:
         try:
+            check_exr_size(members["exr"], f"{key}.exr")
             layers = decode_example(members["exr"], f"{key}.exr")
-        except (ExrError, ValueError, OSError) as error:
+        except (ExrError, ShardError, OSError) as error:
             report.problems.append(f"{where}: {error}")
         else:
             report.problems.extend(f"{where}: {p}" for p in check_layers(layers, ctx.resolution))
@@ -268,9 +278,9 @@ def _check_example(ctx: _Context, name: str, key: str, members: dict[str, bytes]
                                        f"but the job's keep_noisy is {'true' if ctx.keep_noisy else 'false'}")
     if "json" in members:
         try:
-            meta = json.loads(members["json"])
-        except ValueError as error:
-            report.problems.append(f"{where}: {key}.json does not parse ({error})")
+            meta = decode_json(members["json"], f"{key}.json")
+        except ShardError as error:
+            report.problems.append(f"{where}: {error}")
         else:
             report.problems.extend(f"{where}: {p}" for p in check_meta(key, meta, ctx.resolution, ctx.fingerprint))
             recorded = meta.get("render", {}).get("denoise") if isinstance(meta.get("render"), dict) else None
@@ -279,9 +289,9 @@ def _check_example(ctx: _Context, name: str, key: str, members: dict[str, bytes]
                                        f"job's denoise is {'oidn' if ctx.denoised else 'none'}")
     if "npz" in members:
         try:
-            points = decode_npz(members["npz"])
-        except Exception as error:  # noqa: BLE001 - zipfile/np.load raise many types on garbage
-            report.problems.append(f"{where}: {key}.npz does not load ({type(error).__name__}: {error})")
+            points = decode_npz(members["npz"], f"{key}.npz")
+        except ShardError as error:
+            report.problems.append(f"{where}: {error}")
         else:
             problems, warnings = check_points(points, ctx.points)
             report.problems.extend(f"{where}: {p}" for p in problems)
@@ -309,16 +319,23 @@ def _check_shard(ctx: _Context, name: str, entry: dict | None) -> None:
                 report.problems.append(f"{name}: sha256 {sha[:16]}... differs from the manifest's "
                                        f"{str(entry.get('sha256'))[:16]}...")
     keys = []
+    recorded = entry.get("bytes") if entry is not None else None
+    # The manifest's size bounds what is read of the shard (a file that grew is still read only
+    # as far as the manifest says; the size mismatch is reported above).
+    shard_bytes = recorded if isinstance(recorded, int) and not isinstance(recorded, bool) and recorded >= 0 else None
     try:
-        for key, members in iter_members(path):
+        for key, members in iter_members(path, shard_bytes=shard_bytes):
             keys.append(key)
             report.examples += 1
             try:
                 _check_example(ctx, name, key, members)
             except Exception as error:  # noqa: BLE001 - a verifier reports, it does not crash
                 report.problems.append(f"{name}: {key}: unexpected {type(error).__name__} while checking: {error}")
-    except (ShardError, OSError, ValueError) as error:
+    except ShardError as error:
         report.problems.append(f"{name}: {_strip(error, path)}")
+    except Exception as error:  # noqa: BLE001 - iter_members raises ShardError; anything else is a bug, reported
+        report.problems.append(f"{name}: unexpected {type(error).__name__} after key {keys[-1] if keys else None!r}: "
+                               f"{error}")
     if entry is None:
         return
     listed = entry.get("examples")
@@ -352,9 +369,9 @@ def _load_manifest(out: Path, report: VerifyReport) -> dict | None:
         report.problems.append(f"{MANIFEST}: missing")
         return None
     try:
-        manifest = json.loads(path.read_text())
-    except (OSError, ValueError) as error:
-        report.problems.append(f"{MANIFEST}: does not parse ({error})")
+        manifest = json.loads(path.read_bytes())
+    except (OSError, ValueError, RecursionError) as error:
+        report.problems.append(f"{MANIFEST}: does not parse ({type(error).__name__}: {error})")
         return None
     if not isinstance(manifest, dict) or not isinstance(manifest.get("shards"), list) \
             or not all(isinstance(s, dict) for s in manifest["shards"]):
@@ -366,6 +383,36 @@ def _load_manifest(out: Path, report: VerifyReport) -> dict | None:
     if not isinstance(resolution, int):
         report.problems.append(f"{MANIFEST}: no job.image.resolution, image sizes are not checked")
     return manifest
+
+
+def _check_totals(ctx: _Context, manifest: dict) -> None:
+    """The manifest's totals and failures against its shards and what the shards hold."""
+    report = ctx.report
+    total = sum(s.get("count") for s in manifest["shards"] if isinstance(s.get("count"), int))
+    if manifest.get("num_examples") != total:
+        report.problems.append(f"{MANIFEST}: num_examples is {manifest.get('num_examples')}, "
+                               f"the shards' counts add up to {total}")
+    failures = manifest.get("failures") or []
+    if not isinstance(failures, list):
+        report.problems.append(f"{MANIFEST}: failures is not a list")
+        return
+    if failures:
+        failed = [k for f in failures if isinstance(f, dict) and isinstance(f.get("examples"), list)
+                  for k in f["examples"] if isinstance(k, str)]
+        report.warnings.append(f"{MANIFEST}: {len(failures)} recorded failures ({len(failed)} examples not "
+                               f"rendered)")
+        for key in failed:
+            if key in ctx.seen:
+                report.problems.append(f"{ctx.seen[key]}: {key}: recorded as failed in the manifest but present")
+
+
+def _guarded(report: VerifyReport, where: str, check, *args) -> None:
+    """Run one check; an exception it raises becomes a problem naming ``where`` (the checks read
+    untrusted bytes and manifests: the report must survive whatever they hold)."""
+    try:
+        check(*args)
+    except Exception as error:  # noqa: BLE001 - a verifier reports, it does not crash
+        report.problems.append(f"{where}: unexpected {type(error).__name__} while checking: {error}")
 
 
 def verify_dataset(out: Path) -> VerifyReport:
@@ -380,7 +427,7 @@ def verify_dataset(out: Path) -> VerifyReport:
     on_disk = sorted(p.name for p in out.glob("*.tar") if not p.name.startswith("."))
     if manifest is None:
         for name in on_disk:  # still say what is wrong inside them
-            _check_shard(ctx, name, None)
+            _guarded(report, name, _check_shard, ctx, name, None)
         return report
     listed = []
     for entry in manifest["shards"]:
@@ -392,22 +439,11 @@ def verify_dataset(out: Path) -> VerifyReport:
             report.problems.append(f"{name}: listed twice in the manifest")
             continue
         listed.append(name)
-        _check_shard(ctx, name, entry)
+        _guarded(report, name, _check_shard, ctx, name, entry)
     for name in on_disk:
         if name not in listed:
             report.problems.append(f"{name}: a tar in the dataset folder that the manifest does not list")
-    total = sum(s.get("count") for s in manifest["shards"] if isinstance(s.get("count"), int))
-    if manifest.get("num_examples") != total:
-        report.problems.append(f"{MANIFEST}: num_examples is {manifest.get('num_examples')}, "
-                               f"the shards' counts add up to {total}")
-    failures = manifest.get("failures") or []
-    if isinstance(failures, list) and failures:
-        failed = [k for f in failures if isinstance(f, dict) for k in (f.get("examples") or [])]
-        report.warnings.append(f"{MANIFEST}: {len(failures)} recorded failures ({len(failed)} examples not "
-                               f"rendered)")
-        for key in failed:
-            if key in ctx.seen:
-                report.problems.append(f"{ctx.seen[key]}: {key}: recorded as failed in the manifest but present")
+    _guarded(report, MANIFEST, _check_totals, ctx, manifest)
     for leftover in sorted(out.glob(".*.partial")):
         report.warnings.append(f"{leftover.name}: leftover of an interrupted writer (not data; delete it "
                                f"or re-run the render)")

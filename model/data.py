@@ -51,10 +51,16 @@ epoch only. Call ``set_epoch(e)`` before each ``iter(loader)`` (worker processes
 when an iterator starts, so ``persistent_workers`` must stay off).
 
 Errors. An example whose size is not ``resolution`` raises :class:`ResolutionError` naming the
-shard, key and both sizes (never resized, never skipped). A corrupt example or shard (ShardError,
-ExrError or another ValueError while reading or decoding) raises :class:`CorruptExampleError`
-naming the shard and the key; with ``skip_corrupt`` it is logged (warning, logger ``model.data``),
-counted and skipped. The count reaches the trainer as the ``skipped`` field of the stream's next
+shard, key and both sizes (never resized, never skipped). A corrupt example or shard raises
+:class:`CorruptExampleError` naming the shard and the key, with the reason: anything the bounded
+readers of :mod:`dataprep.shards` refuse (member and npz sizes, JSON depth, EXR data windows), a
+camera that ``shards.camera_problems`` refuses (NaN or inf in ``K`` or ``cam_to_world``, a
+non-rigid ``cam_to_world``, non-positive focal lengths), NaN or inf in a layer the loader reads
+(rgb, mask, the observation layers) or in the points it keeps (docs/format.md allows neither,
+background pixels included), or any other exception while decoding (the type is in the
+message). With ``skip_corrupt`` it is logged (warning, logger ``model.data``), counted and
+skipped; a MemoryError is never skipped (the readers are bounded, so it is the machine's, not
+the example's). The count reaches the trainer as the ``skipped`` field of the stream's next
 example (so summing the field over a run counts every skip except those after a stream's last
 example, which only the warning reports) and as ``dataset.skipped`` when num_workers is 0. A
 truncated tar ends that shard after its last complete example. A tar cut exactly at a member header boundary reads as a shorter shard:
@@ -72,9 +78,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, default_collate, get_worker_info
 
-from dataprep.exr import ExrError
 from dataprep.schema import OBSERVATION_LAYERS
-from dataprep.shards import ShardError, decode_members, iter_members
+from dataprep.shards import ShardError, camera_problems, decode_members, iter_members
 
 from . import normalise
 
@@ -189,11 +194,21 @@ def example_tensors(example, *, resolution: int, depth_scale_m: float, surface_p
         raise ResolutionError(f"{where} is {width}x{height} pixels, the configured resolution is "
                               f"{resolution}x{resolution} (network.resolution); render the shards at that "
                               f"size or change the config (examples are never resized)")
-    camera = example.meta["camera"]
+    camera = example.meta.get("camera") if isinstance(example.meta, dict) else None
+    problems = camera_problems(camera)
+    if problems:
+        raise ShardError(f"{where}: {'; '.join(problems)}")
     cam_to_world = np.asarray(camera["cam_to_world"], np.float64)
     z_ref = normalise.reference_depth(cam_to_world)
     mask = layers["mask"][0] > 0.5
     x0 = torch.cat([layers[layer.name].float() for layer in OBSERVATION_LAYERS])
+    # The format allows no NaN or inf in any layer (normalise_x0 would clip an inf into range and
+    # pass a NaN on). One float32 sum per tensor instead of isfinite().all(): NaN or inf anywhere
+    # makes it non-finite, and it costs 0.7 ms instead of 15 on a 512^2 x0 (one thread); a finite
+    # sum could overflow only for values ~1e32, which no map holds (such an example is refused too).
+    if not all(torch.isfinite(torch.sum(t, dtype=torch.float32)) for t in (x0, layers["rgb"], layers["mask"])):
+        bad = [name for name, t in layers.items() if not torch.isfinite(t).all()]
+        raise ShardError(f"{where}: layers {bad} hold NaN or inf (docs/format.md allows neither)")
     x0 = normalise.normalise_x0(x0, mask, z_ref, depth_scale_m, channel_axis=0)
     image = normalise.tone_map(layers["rgb"][:3]).masked_fill_(~mask, -1.0)
     rng = np.random.default_rng([seed, epoch, visit, *_key_seed(example.key)])
@@ -207,6 +222,9 @@ def example_tensors(example, *, resolution: int, depth_scale_m: float, surface_p
     }
     out.update(_subsample(rng, points, _SURFACE, surface_points, where))
     out.update(_subsample(rng, points, _NEAR, near_points, where))
+    bad = [name for name in ("K", "z_ref") + _SURFACE + _NEAR if not torch.isfinite(out[name].sum())]
+    if bad:
+        raise ShardError(f"{where}: {bad} hold NaN or inf in float32 (docs/format.md allows neither)")
     out["key"] = example.key
     return out
 
@@ -299,7 +317,9 @@ class ShardDataset(IterableDataset):
                 index, counter[0] = counter[0], counter[0] + 1
                 if index % modulus == residue:
                     yield shard, key, members
-        except (ShardError, OSError) as error:
+        except MemoryError:
+            raise
+        except Exception as error:  # noqa: BLE001 - iter_members raises ShardError; anything else is the shard's too
             # A truncated or unreadable tar ends this shard after its last complete example. With the
             # example split every stream reads it; only the owner of the next index counts it.
             where = f"after {last!r}" if last else "<first>"
@@ -335,9 +355,9 @@ class ShardDataset(IterableDataset):
                                       surface_points=self.surface_points,
                                       near_points=self.near_points, seed=self.seed, epoch=self.epoch,
                                       visit=visit, shard=shard)
-            except ResolutionError:
+            except (ResolutionError, MemoryError):
                 raise
-            except (ShardError, ExrError, ValueError, KeyError, TypeError) as error:
+            except Exception as error:  # noqa: BLE001 - malformed bytes raise RecursionError, IndexError, ...
                 self._skip(CorruptExampleError(shard, key, f"{type(error).__name__}: {error}"), state)
                 continue
             out["skipped"] = torch.tensor(state["skips"], dtype=torch.int64)

@@ -263,3 +263,127 @@ def test_make_loader_batches(dataset):
     assert batch["K"].shape == (3, 3, 3) and batch["z_ref"].shape == (3,)
     assert batch["near_inside"].shape == (3, NEAR) and batch["surface_xyz"].shape == (3, SURFACE, 3)
     assert isinstance(batch["key"], list) and len(batch["key"]) == 3 and all(isinstance(k, str) for k in batch["key"])
+
+
+def _one_changed(dataset: Path, folder: Path, key: str, ext: str, change) -> Path:
+    """shard-000000.tar with member ``key.ext`` replaced by change(its bytes), in ``folder``."""
+    folder.mkdir()
+    members = dict(iter_members(dataset / "shard-000000.tar"))
+    members[key] = {**members[key], ext: change(members[key][ext])}
+    write_shard(folder / "shard-000000.tar", members)
+    return folder
+
+
+def _camera_edit(edit):
+    def change(data: bytes) -> bytes:
+        import json
+        meta = json.loads(data)
+        edit(meta["camera"])
+        return json.dumps(meta).encode()
+    return change
+
+
+# (what to change in the camera record, the phrase the refusal must hold)
+CAMERA_FAULTS = {
+    "nan_K": (lambda c: c["K"][1].__setitem__(2, float("nan")), "camera K is not finite"),
+    "inf_K": (lambda c: c["K"][0].__setitem__(0, float("inf")), "camera K is not finite"),
+    "nan_pose": (lambda c: c["cam_to_world"][0].__setitem__(0, float("nan")), "cam_to_world is not finite"),
+    "inf_pose": (lambda c: c["cam_to_world"][2].__setitem__(3, -float("inf")), "cam_to_world is not finite"),
+    "scaled_pose": (lambda c: c.__setitem__("cam_to_world", (np.diag([2.0, 2.0, 2.0, 1.0]) @ np.asarray(
+        c["cam_to_world"])).tolist()), "is not rigid"),
+    "sheared_pose": (lambda c: c["cam_to_world"][0].__setitem__(1, c["cam_to_world"][0][1] + 1e-3), "is not rigid"),
+    "mirrored_pose": (lambda c: c.__setitem__("cam_to_world", (np.asarray(c["cam_to_world"]) @ np.diag(
+        [1.0, -1.0, 1.0, 1.0])).tolist()), "is not rigid"),
+    "projective_row": (lambda c: c["cam_to_world"][3].__setitem__(2, 0.1), "last row"),
+    "zero_focal": (lambda c: c["K"][0].__setitem__(0, 0.0), "focal lengths"),
+    "negative_focal": (lambda c: c["K"][1].__setitem__(1, -c["K"][1][1]), "focal lengths"),
+    "no_camera": (lambda c: c.clear(), "camera K has shape"),
+}
+
+
+@pytest.mark.parametrize("fault", sorted(CAMERA_FAULTS))
+def test_bad_camera_is_refused_or_skipped_and_counted(dataset, tmp_path, fault):
+    edit, phrase = CAMERA_FAULTS[fault]
+    folder = _one_changed(dataset, tmp_path / "bad", "a_v002", "json", _camera_edit(edit))
+    with pytest.raises(CorruptExampleError, match=phrase) as info:
+        list(make(folder))
+    assert info.value.key == "a_v002" and "shard-000000.tar" in str(info.value)
+    ds = make(folder, skip_corrupt=True)
+    examples = list(ds)
+    assert [e["key"] for e in examples] == ["a_v000", "a_v001", "a_v003"]
+    assert ds.skipped == 1 and sum(int(e["skipped"]) for e in examples) == 1
+
+
+def test_a_pose_rounded_to_float32_is_still_rigid(dataset, tmp_path):
+    edit = lambda c: c.__setitem__("cam_to_world", np.asarray(c["cam_to_world"], np.float32).tolist())  # noqa: E731
+    folder = _one_changed(dataset, tmp_path / "f32", "a_v002", "json", _camera_edit(edit))
+    assert [e["key"] for e in make(folder)] == ["a_v000", "a_v001", "a_v002", "a_v003"]
+
+
+def _exr_edit(edit):
+    def change(data: bytes) -> bytes:
+        from dataprep.exr import decode_example, encode_example
+        layers = decode_example(data)
+        edit(layers)
+        return encode_example(layers)
+    return change
+
+
+def test_nan_or_inf_in_a_layer_is_refused(dataset, tmp_path):
+    """The format allows neither anywhere, background pixels included (normalise_x0 would clip an
+    inf into range and carry a NaN into training)."""
+    def at(value, layer, where):
+        def edit(layers):
+            rows, cols = np.nonzero(layers["mask"][..., 0] == where)
+            layers[layer][rows[0], cols[0], 0] = value
+        return edit
+
+    for value, layer, where in ((np.nan, "depth_back", 1), (np.inf, "normal_front", 1), (np.nan, "rgb", 1),
+                                (-np.inf, "albedo_back", 0), (np.nan, "mask", 0)):
+        folder = _one_changed(dataset, tmp_path / f"{layer}{value}{where}", "a_v001", "exr",
+                              _exr_edit(at(value, layer, where)))
+        with pytest.raises(CorruptExampleError, match=rf"layers \['{layer}'\] hold NaN or inf") as info:
+            list(make(folder))
+        assert info.value.key == "a_v001"
+        ds = make(folder, skip_corrupt=True)
+        assert [e["key"] for e in ds] == ["a_v000", "a_v002", "a_v003"] and ds.skipped == 1
+
+
+def test_nan_points_are_refused(dataset, tmp_path):
+    from dataprep.shards import decode_npz, encode_npz
+
+    def change(data: bytes) -> bytes:
+        arrays = decode_npz(data)
+        arrays["near_xyz"][:, 1] = np.nan          # every row, so any subsample meets one
+        return encode_npz(arrays)
+    folder = _one_changed(dataset, tmp_path / "points", "a_v003", "npz", change)
+    with pytest.raises(CorruptExampleError, match="near_xyz") as info:
+        list(make(folder))
+    assert info.value.key == "a_v003"
+
+
+def test_malformed_members_never_escape_skip_corrupt(dataset, tmp_path):
+    """Bytes the readers refuse (deep JSON: RecursionError in json; an npz whose header claims more
+    than its data; a JSON that is no object) are skipped and counted like any corrupt example."""
+    import io
+    import zipfile
+
+    def lying_npz(data: bytes) -> bytes:
+        buffer = io.BytesIO()
+        with zipfile.ZipFile(buffer, "w") as archive:
+            header = io.BytesIO()
+            np.lib.format.write_array_header_1_0(header, {"descr": "<f4", "fortran_order": False,
+                                                          "shape": (1 << 40, 3)})
+            archive.writestr("surface_xyz.npy", header.getvalue() + bytes(64))
+        return buffer.getvalue()
+
+    cases = {"json": lambda data: b"[" * 100_000 + b"]" * 100_000, "npz": lying_npz}
+    for ext, change in cases.items():
+        folder = _one_changed(dataset, tmp_path / ext, "a_v000", ext, change)
+        with pytest.raises(CorruptExampleError, match="a_v000"):
+            list(make(folder))
+        ds = make(folder, skip_corrupt=True)
+        assert [e["key"] for e in ds] == ["a_v001", "a_v002", "a_v003"] and ds.skipped == 1
+    folder = _one_changed(dataset, tmp_path / "list", "a_v000", "json", lambda data: b"[1, 2]")
+    with pytest.raises(CorruptExampleError, match="not a JSON object"):
+        list(make(folder))

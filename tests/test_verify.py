@@ -195,3 +195,90 @@ def test_preview_rows_and_content(rendered, tmp_path):
     one = write_dataset_preview(rendered / SHARD, tmp_path / "one.png", max_examples=1)
     assert one == keys[:1]
     assert Image.open(tmp_path / "one.png").size == sheet_size(1, resolution, resolution)
+
+
+def _rewrite(dataset: Path, examples: dict) -> None:
+    """Write the shard and make the manifest's size and sha256 match, so only content checks fire."""
+    sha, size = write_shard(dataset / SHARD, examples)
+    manifest = _manifest(dataset)
+    manifest["shards"][0].update(sha256=sha, bytes=size)
+    _save_manifest(dataset, manifest)
+
+
+# (what to change in the camera record, the phrase verify's problem must hold)
+CAMERA_FAULTS = {
+    "nan_K": (lambda c: c["K"][0].__setitem__(2, float("nan")), "camera K is not finite"),
+    "inf_pose": (lambda c: c["cam_to_world"][1].__setitem__(3, float("inf")), "camera cam_to_world is not finite"),
+    "scaled_pose": (lambda c: c.__setitem__("cam_to_world", (np.diag([1.01, 1.01, 1.01, 1.0]) @ np.asarray(
+        c["cam_to_world"])).tolist()), "cam_to_world is not rigid"),
+    "mirrored_pose": (lambda c: c.__setitem__("cam_to_world", (np.asarray(c["cam_to_world"]) @ np.diag(
+        [-1.0, 1, 1, 1])).tolist()), "cam_to_world is not rigid"),
+    "bottom_row": (lambda c: c["cam_to_world"][3].__setitem__(0, 0.5), "cam_to_world's last row"),
+    "zero_focal": (lambda c: c["K"][1].__setitem__(1, 0.0), "focal lengths"),
+    "negative_focal": (lambda c: c["K"][0].__setitem__(0, -c["K"][0][0]), "focal lengths"),
+    "ragged_K": (lambda c: c.__setitem__("K", [[1, 0], [0, 1, 2]]), "camera K is not a 3x3 array"),
+    "beyond_float32": (lambda c: c["K"][0].__setitem__(0, 1e300), "camera K is not finite"),
+}
+
+
+@pytest.mark.parametrize("fault", sorted(CAMERA_FAULTS))
+def test_camera_problems_are_reported(dataset, fault):
+    edit, phrase = CAMERA_FAULTS[fault]
+    examples = dict(iter_members(dataset / SHARD))
+    key = sorted(examples)[1]
+    meta = json.loads(examples[key]["json"])
+    edit(meta["camera"])
+    examples[key] = {**examples[key], "json": json.dumps(meta).encode()}
+    _rewrite(dataset, examples)
+    report = verify_dataset(dataset)
+    assert len(report.problems) == 1, report.problems
+    assert report.problems[0].startswith(f"{SHARD}: {key}: JSON camera") and phrase in report.problems[0], \
+        report.problems
+
+
+def test_rendered_cameras_pass_the_camera_checks(rendered):
+    from dataprep.shards import camera_problems
+    for _, members in iter_members(rendered / SHARD):
+        assert camera_problems(json.loads(members["json"])["camera"]) == []
+
+
+def test_malformed_members_are_problems_naming_the_member(dataset):
+    """What the bounded readers refuse reaches the report with the shard, key and member; the
+    example's other members are still checked."""
+    examples = dict(iter_members(dataset / SHARD))
+    first, second = sorted(examples)
+    examples[first] = {**examples[first], "json": b"[" * 100_000 + b"]" * 100_000}
+    examples[second] = {**examples[second], "npz": b"PK\x05\x06" + bytes(18)}   # an empty zip: no arrays
+    _rewrite(dataset, examples)
+    problems = verify_dataset(dataset).problems
+    assert any(p.startswith(f"{SHARD}: {first}: {first}.json: nested too deeply") for p in problems), problems
+    assert any(p.startswith(f"{SHARD}: {second}: npz lacks arrays") for p in problems), problems
+    assert all(p.startswith(f"{SHARD}: ") for p in problems), problems
+
+
+def test_manifest_size_bounds_what_is_read(dataset):
+    """A shard longer than the size the manifest records is read only as far as the manifest says."""
+    import tarfile
+    data = (dataset / SHARD).read_bytes()
+    manifest = _manifest(dataset)
+    with tarfile.open(dataset / SHARD) as tar:
+        last = tar.getmembers()[-1]
+    manifest["shards"][0]["bytes"] = last.offset_data + last.size - 1   # cuts the last member short
+    _save_manifest(dataset, manifest)
+    report = verify_dataset(dataset)
+    assert any(p.startswith(f"{SHARD}: member {last.name!r} is truncated") for p in report.problems), report.problems
+    assert any(f"size {len(data)} bytes, the manifest says" in p for p in report.problems), report.problems
+
+
+def test_any_manifest_bytes_are_problems_not_exceptions(dataset):
+    manifest = _manifest(dataset)
+    (dataset / "manifest.json").write_bytes(b"[" * 100_000 + b"]" * 100_000)
+    report = verify_dataset(dataset)
+    assert report.problems[0].startswith("manifest.json: does not parse (RecursionError"), report.problems
+    manifest["failures"] = [{"examples": 5}, {"examples": [[1], {"a": 1}, "x"]}, 3]
+    manifest["shards"][0]["bytes"] = "12"
+    _save_manifest(dataset, manifest)
+    report = verify_dataset(dataset)
+    assert all(p.startswith((f"{SHARD}: ", "manifest.json: ")) for p in report.problems), report.problems
+    assert any("manifest says 12" in p for p in report.problems), report.problems
+    assert report.examples == 2
