@@ -11,10 +11,10 @@ same plan, so they produce the same dataset.
 """
 from __future__ import annotations
 
-import ctypes
 import json
 import os
 import signal
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from . import manifest as manifests
 from .lock import FolderBusy, hold
-from .pool import Broken, OutputFailed, ShardRun, WorkersCannotStart, run_local
+from .pool import Broken, OutputFailed, ShardRun, WorkersCannotStart, init_worker, run_local
 from .example import software_versions
 from .denoise import check_available
 from .hdri import hdri_id
@@ -73,19 +73,6 @@ class Summary:
     @property
     def ok(self) -> bool:
         return not self.failures and not self.broken_shards
-
-
-def _init_worker(threads: int) -> None:
-    """Worker process set-up: die with the parent (a kill -9 of the job must not leave orphans
-    writing into ``out``) and share the cores with the other workers."""
-    try:
-        ctypes.CDLL("libc.so.6").prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-    from .variant import mitsuba
-    mitsuba()
-    import drjit as dr
-    dr.set_thread_count(max(1, threads))
 
 
 def manifest_header(plan: Plan, scans_root: Path, hdri_root: Path | None, hdri_checks: list[HdriCheck],
@@ -302,7 +289,7 @@ class _signals_stop_the_job:
 
     def __enter__(self):
         self.previous = {}
-        if threading_is_main():
+        if threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGINT, signal.SIGTERM):
                 self.previous[signum] = signal.signal(signum, self._handler)
         INTERRUPTED.clear()
@@ -319,11 +306,6 @@ class _signals_stop_the_job:
             raise _Stop(signal.SIGINT) from None
         INTERRUPTED.clear()
         return False
-
-
-def threading_is_main() -> bool:
-    import threading
-    return threading.current_thread() is threading.main_thread()
 
 
 def _changed_message(changed: dict[str, list[tuple[str, str]]]) -> str:
@@ -382,5 +364,5 @@ def _execute_ray(job: JobSpec, shards, args, address: str, recycle_after_scans: 
 
 def _ray_shard(job, shard, *args):
     # One Ray task per CPU (Ray's default num_cpus=1): Dr.Jit must not use every core of the node.
-    _init_worker(threads=1)
+    init_worker(threads=1)
     return render_shard(job, shard, *args)

@@ -19,7 +19,7 @@ a 24 GB ``np.zeros`` and an OOM-killed worker):
   accessor without a bufferView (zeros by glTF 2.0) has no bytes of its own: as an attribute or
   morph target of a primitive it may not claim more elements than that primitive's largest
   byte-backed attribute (glTF 2.0 requires every attribute of a primitive to have the same
-  count), as the placeholder of a Draco-compressed primitive at most DRACO_ELEMENTS_PER_BYTE per
+  count), as the bufferView-less accessor of a Draco-compressed primitive at most DRACO_ELEMENTS_PER_BYTE per
   byte of the compressed stream, and anywhere else at most MAX_UNBACKED_COUNT elements.
 """
 from __future__ import annotations

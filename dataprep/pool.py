@@ -81,10 +81,10 @@ def death_reason(exitcode: int) -> str:
     return f"worker killed by signal {number} ({name})" + (f": {why}" if why else "")
 
 
-def _worker_main(conn, threads: int, memory_limit: int | None) -> None:
-    """A worker process: render the shards the parent sends until it sends None."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+def init_worker(threads: int, memory_limit: int | None = None) -> None:
+    """Worker process set-up (local pool and Ray tasks): die with the parent (a kill -9 of the job
+    must not leave orphans writing into ``out``), hold to the memory limit, load Mitsuba and share
+    the cores with the other workers."""
     try:
         ctypes.CDLL("libc.so.6").prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except OSError:
@@ -99,6 +99,13 @@ def _worker_main(conn, threads: int, memory_limit: int | None) -> None:
     mitsuba()
     import drjit as dr
     dr.set_thread_count(max(1, threads))
+
+
+def _worker_main(conn, threads: int, memory_limit: int | None) -> None:
+    """A worker process: render the shards the parent sends until it sends None."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    init_worker(threads, memory_limit)
     from .worker import OutputError, render_shard
     conn.send(("ready",))
     while True:

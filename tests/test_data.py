@@ -219,19 +219,25 @@ def test_truncated_shard_raises_or_is_skipped_and_counted(dataset, tmp_path, cap
     assert ds.skipped == 1 and str(cut) in caplog.text
 
 
+def _refused_then_skipped(folder, bad_key: str, phrase: str) -> None:
+    """The loader refuses `bad_key` of the one-shard dataset in `folder` (a_v000..a_v003) naming it
+    and the shard; with skip_corrupt it yields the other three and counts one skip."""
+    with pytest.raises(CorruptExampleError, match=phrase) as info:
+        list(make(folder))
+    assert info.value.key == bad_key and "shard-000000.tar" in str(info.value)
+    ds = make(folder, skip_corrupt=True)
+    examples = list(ds)
+    assert [e["key"] for e in examples] == [k for k in ("a_v000", "a_v001", "a_v002", "a_v003") if k != bad_key]
+    assert ds.skipped == 1 and sum(int(e["skipped"]) for e in examples) == 1
+
+
 def test_corrupt_example_names_shard_and_key_and_is_skipped(dataset, tmp_path):
     folder = tmp_path / "bad"
     folder.mkdir()
     members = dict(iter_members(dataset / "shard-000000.tar"))
     members["a_v001"]["exr"] = members["a_v001"]["exr"][:100]
     write_shard(folder / "shard-000000.tar", members)
-    with pytest.raises(CorruptExampleError, match="a_v001") as info:
-        list(make(folder))
-    assert info.value.key == "a_v001" and "shard-000000.tar" in str(info.value)
-    ds = make(folder, skip_corrupt=True)
-    examples = list(ds)
-    assert [e["key"] for e in examples] == ["a_v000", "a_v002", "a_v003"]
-    assert ds.skipped == 1 and sum(int(e["skipped"]) for e in examples) == 1
+    _refused_then_skipped(folder, "a_v001", "a_v001")
     # Counted in worker processes too, through the `skipped` field of the stream's next example
     # (one shard, two workers: the example split, worker 1 reads a_v001 then a_v003).
     loader = DataLoader(make(folder, skip_corrupt=True), batch_size=None, num_workers=2)
@@ -305,13 +311,7 @@ CAMERA_FAULTS = {
 def test_bad_camera_is_refused_or_skipped_and_counted(dataset, tmp_path, fault):
     edit, phrase = CAMERA_FAULTS[fault]
     folder = _one_changed(dataset, tmp_path / "bad", "a_v002", "json", _camera_edit(edit))
-    with pytest.raises(CorruptExampleError, match=phrase) as info:
-        list(make(folder))
-    assert info.value.key == "a_v002" and "shard-000000.tar" in str(info.value)
-    ds = make(folder, skip_corrupt=True)
-    examples = list(ds)
-    assert [e["key"] for e in examples] == ["a_v000", "a_v001", "a_v003"]
-    assert ds.skipped == 1 and sum(int(e["skipped"]) for e in examples) == 1
+    _refused_then_skipped(folder, "a_v002", phrase)
 
 
 def test_a_pose_rounded_to_float32_is_still_rigid(dataset, tmp_path):
