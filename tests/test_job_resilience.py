@@ -166,6 +166,7 @@ def test_a_killed_worker_is_charged_to_its_scan_and_retried_once(tmp_path):
     assert killed is not None and job.returncode == 0, stderr[-3000:]
     assert json.loads(stdout)["examples"] == 6
     assert json.loads((out / "manifest.json").read_text())["failures"] == []
+    assert verify_dataset(out).ok
 
 
 # --------------------------------------------------------------------------------- signals, locks
@@ -201,6 +202,7 @@ def test_an_interrupt_stops_at_once_and_loses_nothing(tmp_path, signum, workers)
     assert summary["examples"] == 12 and summary["failures"] == 0
     assert summary["skipped_shards"] == len(finished)
     assert [name for name in os.listdir(out) if name.endswith(".partial")] == []
+    assert verify_dataset(out).ok
 
 
 def test_a_second_render_on_the_same_folder_is_refused_while_the_first_runs(tmp_path):
