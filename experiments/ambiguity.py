@@ -45,7 +45,7 @@ from model.normalise import ALBEDO, NORMALS
 from model.sample import conditioning_from_example, load_model, sample
 from model.train import train
 
-from . import figures, modes
+from . import figures, gains, modes
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN_JOB = ROOT / "render_jobs" / "ambiguity_train.toml"
@@ -56,9 +56,7 @@ STRATEGIES = {"every step": 1, "every 10": 10, "every 25": 25, "final only": 0}
 # of every parallel reduction), so the same seed gives the same numbers on a 2- and a 16-core machine
 # of one CPU model (docs/ambiguity.md, "What differs between machines").
 TRAIN_THREADS = 1                        # per training process; the two models train side by side
-EVAL_THREADS = 2
-RESPONSE_STEPS = (100, 300, 500)         # t of the x_t-response probe (cosine: abar_t 0.97, 0.79, 0.49)
-RESPONSE_DRAWS = 8                      # noise draws per test input and t
+EVAL_THREADS = 1                         # not 2: beside another busy process, 2 OpenMP threads on 2 cores ran ~10x slower
 BEST_OF = (1, 5, 10)
 MODELS = ("diffusion", "deterministic")
 
@@ -79,48 +77,62 @@ class Preset:
 
 
 PRESETS = {
-    "ci": Preset(resolution=32, views_per_scan=48, train_steps=1500, lr=1e-3, schedule="cosine", render_patch=8,
+    "ci": Preset(resolution=32, views_per_scan=48, train_steps=800, lr=1e-3, schedule="cosine", render_patch=8,
                  samples=8, strategy_samples=2, ddim_steps=50, mesh_resolution=64),
-    "full": Preset(resolution=32, views_per_scan=96, train_steps=8000, lr=5e-4, schedule="cosine", render_patch=8,
-                   samples=32, strategy_samples=8, ddim_steps=50, mesh_resolution=128),
+    "full": Preset(resolution=32, views_per_scan=96, train_steps=3000, lr=1e-3, schedule="cosine", render_patch=8,
+                   samples=16, strategy_samples=2, ddim_steps=50, mesh_resolution=128),
 }
 
 
-def _first_wave(depth_scale_m: float, loss_average: str):
-    """The first wave's loss setup (no mask term) with the given depth scale and x0 averaging."""
-    def change(c):
-        c = dataclasses.replace(c, observations=dataclasses.replace(c.observations, depth_scale_m=depth_scale_m,
-                                                                    loss_average=loss_average))
-        return dataclasses.replace(c, loss=dataclasses.replace(c.loss, mask=0.0))
-    return change
+# The miniature's deviations from the tiny config, each measured on this data (docs/ambiguity.md,
+# "Training in which both factors are learned"; the paper's presets keep the paper's settings):
+NO_CLIP = {"train": {"grad_clip": 0.0}}             # the paper clips nothing; at 1.0 every step was cut 8-17x
+LOW_T = {"diffusion": {"low_t_fraction": 0.5}}      # half the draws of t from U{1..300}: where x_t shows the pack
+# Depth over 1/16 m: the backpack's per-pixel difference between the shape modes is then as large as the
+# colour modes', so x_t shows both up to the same t; its x0 loss weighed (1/16 / 0.25)^2 = 1/16: its
+# errors cost what they cost over 0.25 m, so the unit changes how clearly x_t shows depth and not
+# how much depth weighs against albedo and normals (at weight 1/4 depth was read and colour was not).
+DEPTH_UNIT_M, DEPTH_WEIGHT = 0.0625, 0.0625
+DEPTH = {"observations": {"depth_scale_m": DEPTH_UNIT_M, "depth_loss_weight": DEPTH_WEIGHT}}
 
 
-# The geometry table's hypotheses (docs/ambiguity.md, "The geometry factor"), one change at a time:
-# name -> (change of the experiment's config, what it is). The first four form a chain from the first
-# wave's observation representation to today's default; the last two each change the default once.
+def _merge(*changes: dict) -> dict:
+    out: dict = {}
+    for change in changes:
+        for table, values in change.items():
+            out.setdefault(table, {}).update(values)
+    return out
+
+
+# The geometry table's rows (experiments/geometry_table.py): name -> (overrides of the tiny config as
+# TOML tables, what they are). `default` is what the experiment trains; `tiny` is the tiny config
+# unchanged (the default before issue 24); the rest add one change at a time.
 VARIANTS = {
-    "first_wave": (_first_wave(1.0, "channel"),
-                   "depth over 1 m, x0 losses per channel, no mask term (the first wave's; shading in sRGB as today)"),
-    "depth_scale": (_first_wave(0.25, "channel"), "first_wave + depth over 0.25 m"),
-    "type_average": (_first_wave(0.25, "type"), "depth_scale + x0 losses per observation type"),
-    "default": (lambda c: c, "type_average + the mask term (weight 0.2): today's defaults"),
-    "min_snr": (lambda c: dataclasses.replace(c, diffusion=dataclasses.replace(c.diffusion, loss_weighting="min_snr")),
-                "default + min-SNR-5 weighting of the x0 losses over t"),
-    "wide": (lambda c: dataclasses.replace(c, network=dataclasses.replace(c.network, feature_dim=64, f_hidden=128)),
-             "default + twice the feature width (g's features 64, f's MLP 128)"),
+    "tiny": ({}, "the tiny config: depth over 0.25 m, t ~ U{1..T}, gradient norm clipped at 1.0 (before issue 24)"),
+    "no_clip": (NO_CLIP, "tiny without gradient clipping (the paper)"),
+    "generate_x10": (_merge(NO_CLIP, {"loss": {"vlb_generate": 10.0}}), "no_clip + the generated x0 loss weighed 10"),
+    "low_t": (_merge(NO_CLIP, LOW_T), "no_clip + half the training t from U{1..300}"),
+    "depth_0125": (_merge(NO_CLIP, LOW_T, {"observations": {"depth_scale_m": 0.125}}), "low_t + depth over 0.125 m"),
+    "depth_01": (_merge(NO_CLIP, LOW_T, {"observations": {"depth_scale_m": 0.1}}), "low_t + depth over 0.1 m"),
+    "depth_00625": (_merge(NO_CLIP, LOW_T, {"observations": {"depth_scale_m": DEPTH_UNIT_M}}),
+                    f"low_t + depth over {DEPTH_UNIT_M} m"),
+    "depth_00625_w4": (_merge(NO_CLIP, LOW_T, {"observations": {"depth_scale_m": DEPTH_UNIT_M, "depth_loss_weight": 0.25}}),
+                       "depth_00625 + its x0 loss weighed 1/4 (depth's spread over the data then the other types')"),
+    "default": (_merge(NO_CLIP, LOW_T, DEPTH), f"depth_00625 + its x0 loss weighed {DEPTH_WEIGHT} (its cost over 0.25 m)"),
 }
 
 
 def model_configs(preset: Preset, variant: str = "default") -> dict[str, model_config.Config]:
     """The tiny config at the preset's resolution and budget, changed by the variant, and its
     deterministic ablation."""
-    base = VARIANTS[variant][0](model_config.tiny())
+    base = model_config.tiny()
     base = dataclasses.replace(
         base, network=dataclasses.replace(base.network, resolution=preset.resolution),
         render=dataclasses.replace(base.render, patch=preset.render_patch),
         diffusion=dataclasses.replace(base.diffusion, schedule=preset.schedule),
         train=dataclasses.replace(base.train, max_steps=preset.train_steps, lr=preset.lr, warmup_steps=100,
                                   checkpoint_every=max(1, preset.train_steps // 8), seed=preset.seed))
+    base = model_config.apply_overrides(base, VARIANTS[variant][0], f"variant {variant}")
     return {"diffusion": base,
             "deterministic": dataclasses.replace(base, diffusion=dataclasses.replace(base.diffusion, deterministic=True))}
 
@@ -246,7 +258,9 @@ def ambiguity_check(conds: dict, truth: dict, mask: np.ndarray) -> dict:
 
 def placement(x: np.ndarray, truth: dict, mask: np.ndarray) -> dict:
     coords = {factor: modes.coordinate(x, truth, mask, factor) for factor in modes.FACTORS}
-    return {"lambda": coords, "mode": modes.classify(coords), **modes.distances(x, truth, mask)}
+    reported = {name: modes.coordinate(x, truth, mask, name) for name in modes.REPORTED}
+    return {"lambda": coords, "lambda_reported": reported, "mode": modes.classify(coords),
+            **modes.distances(x, truth, mask)}
 
 
 def image_errors(x: np.ndarray, target: np.ndarray, mask: np.ndarray) -> dict:
@@ -284,7 +298,7 @@ def evaluate(out: Path, preset: Preset, log, names=MODELS) -> dict:
     truth = {name: observations(c.x0, cfg)[0] for name, c in conds.items()}
     mask = conds[modes.MODES[0]].mask[0, 0].numpy() > 0
     report = {"preset": dataclasses.asdict(preset), "ambiguity": ambiguity_check(conds, truth, mask),
-              "regions": {f: int(modes.factor_region(truth, mask, f).sum()) for f in modes.FACTORS},
+              "regions": {f: int(modes.factor_region(truth, mask, f).sum()) for f in modes.COORDINATES},
               "mask_pixels": int(mask.sum())}
 
     # Deterministic baseline: one answer per input (x_t = 0, t = T).
@@ -312,7 +326,7 @@ def evaluate(out: Path, preset: Preset, log, names=MODELS) -> dict:
     report["summary"] = {kind: summarise(per_case, deterministic, kind) for kind in KINDS}
     report["best_of_n"] = {kind: best_of_n_table(per_case, kind) for kind in KINDS}
     report["per_input"] = per_input_coverage(per_case)
-    report["xt_response"] = xt_response(models["diffusion"], cfg, conds, truth, mask, preset)
+    report["gains"] = xt_gains(models["diffusion"], cfg, conds, preset)
     if "deterministic" not in models:
         return report
     report["strategies"] = compare_strategies(models["diffusion"], cfg, conds, truth, mask, preset, log)
@@ -380,35 +394,22 @@ def best_of_n_table(per_case: dict, kind: str) -> dict:
     return table
 
 
-@torch.no_grad()
-def xt_response(model, cfg, conds: dict, truth: dict, mask: np.ndarray, preset: Preset) -> dict:
-    """Does h's x0_bar follow the back colour (and shape) that x_t carries? For each test input, x_t is
-    drawn from q(x_t | x0) of that input's own true observation set (RESPONSE_DRAWS noise draws at
-    each t of RESPONSE_STEPS) and the coordinates of generate's x0_bar are measured. ``response`` is
-    the mean colour coordinate given a red back in x_t minus the mean given a blue one: 0 for a
-    generator that ignores x_t (the deterministic ablation never sees it), 1 for one that reads the
-    colour exactly; ``shape_response`` the same for the shape factor (pack minus plain).
-    This is the mechanism that lets sampling commit to either colour; unlike the sampled fractions it
-    is a smooth function of the weights (docs/ambiguity.md, "The CI version")."""
-    diffusion = Diffusion(cfg.diffusion)
-    generator = torch.Generator().manual_seed(sampling_seed(preset, 5000))
-    rows = {}
-    for t_value in RESPONSE_STEPS:
-        coords = {}
-        for case, cond in conds.items():
-            x0 = cond.x0.expand(RESPONSE_DRAWS, -1, -1, -1)
-            m = cond.mask.expand(RESPONSE_DRAWS, -1, -1, -1)
-            t = torch.full((RESPONSE_DRAWS,), t_value, dtype=torch.long)
-            x_t = diffusion.q_sample(x0, t, m, torch.randn(x0.shape, generator=generator))
-            features, _, _ = model.features(x_t, cond.image.expand(RESPONSE_DRAWS, -1, -1, -1), t)
-            x0_bar = observations(model.generate(features, t), cfg)
-            coords[case] = {factor: [modes.coordinate(x, truth, mask, factor) for x in x0_bar] for factor in modes.FACTORS}
-        given = lambda factor, cases: float(np.mean([v for case in cases for v in coords[case][factor]]))  # noqa: E731
-        blue, red = given("colour", ("plain_blue", "pack_blue")), given("colour", ("plain_red", "pack_red"))
-        plain, pack = given("shape", ("plain_blue", "plain_red")), given("shape", ("pack_blue", "pack_red"))
-        rows[str(t_value)] = {"colour_given_blue": blue, "colour_given_red": red, "response": red - blue,
-                              "shape_given_plain": plain, "shape_given_pack": pack, "shape_response": pack - plain}
-    return rows
+SURFACE_GAIN_STEPS = (100,)    # the rendered surface's gains: one t (each is 192 renders of 8 views)
+
+
+def xt_gains(model, cfg, conds: dict, preset: Preset) -> dict:
+    """experiments.gains on this run's four test people: per observation type, how much h's x0_bar
+    (at gains.STEPS) and the rendered surface (at SURFACE_GAIN_STEPS) follow the back that x_t
+    carries, beside the instrument's controls, which must read 1, 0 and depth only
+    (``control_problems`` lists any that do not)."""
+    first = conds[modes.MODES[0]]
+    people = ({k: c.x0 for k, c in conds.items()}, {k: c.image for k, c in conds.items()}, first.mask)
+    diffusion, seed = Diffusion(cfg.diffusion), sampling_seed(preset, 5000)
+    result = gains.instrument({"generated": gains.generated(model)}, diffusion, *people, seed=seed)
+    result.update(gains.instrument({"surface": gains.rendered(model, first)}, diffusion, *people, seed=seed,
+                                   steps=SURFACE_GAIN_STEPS, with_controls=False))
+    result["control_problems"] = gains.controls_hold(result)
+    return result
 
 
 def compare_strategies(model, cfg, conds, truth, mask, preset: Preset, log) -> dict:
@@ -454,6 +455,7 @@ def main(argv=None) -> int:
     parser.add_argument("--preset", choices=sorted(PRESETS), default="full")
     parser.add_argument("--out", type=Path, default=Path("out/ambiguity"))
     parser.add_argument("--train-steps", type=int, default=None, help="override the preset's training budget")
+    parser.add_argument("--lr", type=float, default=None, help="override the preset's learning rate")
     parser.add_argument("--seed", type=int, default=None,
                         help="training and sampling seed (default 0; the rendered data do not change)")
     parser.add_argument("--variant", choices=sorted(VARIANTS), default="default",
@@ -470,6 +472,8 @@ def main(argv=None) -> int:
         preset = dataclasses.replace(preset, train_steps=args.train_steps)
     if args.seed is not None:
         preset = dataclasses.replace(preset, seed=args.seed)
+    if args.lr is not None:
+        preset = dataclasses.replace(preset, lr=args.lr)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     log = lambda message: print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)  # noqa: E731

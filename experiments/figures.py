@@ -17,7 +17,7 @@ from PIL import Image, ImageDraw
 from model.normalise import ALBEDO, NORMALS
 from model.sample import heatmap
 
-from . import modes
+from . import gains, modes
 
 SCALE = 4                    # nearest-neighbour upscaling of 32 px maps for the page
 GREY = np.array([0.25, 0.25, 0.25])
@@ -142,7 +142,8 @@ def markdown_report(report: dict) -> str:
     lines += [f"Inputs: masks identical {a['masks_identical']}, front maps max |difference| "
               f"{a['front_maps_max_abs_difference']:.3g}, conditioning images RMS difference {a['image_rms_difference']:.3f} "
               f"(path-tracing noise); {report['mask_pixels']} foreground pixels, of which the colour modes differ on "
-              f"{report['regions']['colour']} and the shape modes on {report['regions']['shape']}.", ""]
+              f"{report['regions']['colour']}, the shape modes' back depth on {report['regions']['shape']} and their back "
+              f"normals on {report['regions'].get('normals', 'n/a')}.", ""]
     kinds = list(report["summary"])
     lines += ["**Mode coverage** (diffusion, final only, all test inputs; a sample is valid when both coordinates "
               f"are within {modes.TOLERANCE} of a mode):", "",
@@ -179,15 +180,15 @@ def markdown_report(report: dict) -> str:
                 lines.append(f"| {KIND_TITLES[kind]} | {case} | {_f(row['shape_plain'], 2)} | {_f(row['shape_pack'], 2)} | "
                              f"{_f(row['colour_blue'], 2)} | {_f(row['colour_red'], 2)} |")
             lines.append(f"| {KIND_TITLES[kind]} | goal met | {block['goal_met']} | | | |")
-    if "xt_response" in report:
-        lines += ["", "**Does x0_bar follow the back colour in x_t?** (colour coordinate of generate's x0_bar for x_t drawn "
-                  "from each test input's own x0; response = given red - given blue: 0 ignores x_t, 1 reads it exactly):", "",
-                  "| t | given a blue back | given a red back | response | shape given plain | given pack | shape response |",
-                  "|---|---|---|---|---|---|---|"]
-        lines += [f"| {t} | {row['colour_given_blue']:.2f} | {row['colour_given_red']:.2f} | {row['response']:.2f} | "
-                  f"{_f(row.get('shape_given_plain'), 2)} | {_f(row.get('shape_given_pack'), 2)} | "
-                  f"{_f(row.get('shape_response'), 2)} |"
-                  for t, row in report["xt_response"].items()]
+    if "gains" in report:
+        g = {name: v for name, v in report["gains"].items() if name != "control_problems"}
+        lines += ["", "**Gains: does the denoiser follow the back in x_t?** (experiments/gains.py; per observation "
+                  "type, the change of the estimate when x_t is swapped between two people who differ in that type, "
+                  "projected on their true difference: 0 ignores x_t, 1 follows it exactly; person swap: the whole "
+                  "person; type swap: that type's back channels only; copy, ignore and copy_depth are the "
+                  "instrument's controls):", "", gains.table(g), "",
+                  "Controls: " + ("as expected (1, 0, depth only)" if not report["gains"]["control_problems"]
+                                  else "; ".join(report["gains"]["control_problems"]))]
     ns = [int(key.removeprefix("best_of_")) for key in next(iter(report["best_of_n"][kinds[0]].values())) if key != "mean"]
     lines += ["", "**Best of N** (each input's own back is the truth; mean over inputs; PSNR in dB, angles in degrees):", "",
               "| observations | metric | " + " | ".join(f"N = {n}" for n in ns) + " | mean over samples |",

@@ -1,16 +1,16 @@
-"""The geometry table of docs/ambiguity.md: the ambiguity experiment's full preset once per
-hypothesis (experiments.ambiguity.VARIANTS), one config change at a time, and a table of what
-each measured.
+"""The geometry table of docs/ambiguity.md: the diffusion model trained once per variant of
+experiments.ambiguity.VARIANTS on the same rendered data, and the gains of experiments/gains.py
+(does the model follow the back depth, normals and colour that x_t carries?) of each.
 
-    .venv/bin/python -m experiments.geometry_table --out out/geometry      # ~2 h on 2 cores
+    .venv/bin/python -m experiments.geometry_table --out out/geometry --train-steps 2000 --lr 1e-3
+    .venv/bin/python -m experiments.geometry_table --out out/geometry --table-only
 
-`default` runs first and in full (both models, the render strategies, the figures); every other
-variant trains the diffusion model alone on default's rendered data (`--hypothesis --data-from`),
-two variants side by side (one torch thread each, as the experiment trains its two models), then
-evaluates them one after the other: two 2-thread evaluations side by side ran ~10x slower than
-one (OpenMP threads oversubscribing 2 cores), and running them in turn changes no float.
-Every run resumes where it stopped, so a killed table continues; `--table-only` rewrites
-table.md from the runs' results.json without training.
+The first variant renders the data (the full preset's: 96 front views per person); every other
+one links to it (`--data-from`). Two variants train side by side (one torch thread each, as the
+experiment trains its two models), then their gains are measured one after the other (two
+evaluations side by side oversubscribe 2 cores). Every run resumes where it stopped; a finished
+one is only measured again. Gains are of the EMA weights, the ones sampling uses, at t = 100:
+h's x0_bar ("generated") and the observation set rendered from the implicit surface ("surface").
 """
 from __future__ import annotations
 
@@ -20,70 +20,82 @@ import subprocess
 import sys
 from pathlib import Path
 
-from .ambiguity import GOAL_FRACTION, VARIANTS
+import torch
 
-ORDER = ("first_wave", "depth_scale", "type_average", "default", "min_snr", "wide")
-KINDS = {"surface": "3D sample (surface rendered)", "generated": "x0_bar"}
+from . import gains
+from .ambiguity import VARIANTS
+
+ORDER = tuple(VARIANTS)
+T = "100"
 
 
-def run_variants(out: Path, preset: str, names: list[str]) -> None:
-    def command(name):
-        args = [sys.executable, "-m", "experiments.ambiguity", "--preset", preset, "--out", str(out / name)]
-        if name != "default":
-            args += ["--variant", name, "--hypothesis", "--data-from", str(out / "default")]
-        return args
+def command(out: Path, name: str, first: str, preset: str, steps: int | None, lr: float | None) -> list[str]:
+    args = [sys.executable, "-m", "experiments.ambiguity", "--preset", preset, "--out", str(out / name),
+            "--variant", name, "--hypothesis", "--train-only"]
+    if name != first:
+        args += ["--data-from", str(out / first)]
+    if steps is not None:
+        args += ["--train-steps", str(steps)]
+    if lr is not None:
+        args += ["--lr", str(lr)]
+    return args
 
-    if "default" in names:
-        subprocess.run(command("default"), check=True)
-    rest = [name for name in names if name != "default"]
+
+def train_variants(out: Path, names: list[str], preset: str, steps: int | None, lr: float | None) -> None:
+    first, rest = names[0], names[1:]
+    subprocess.run(command(out, first, first, preset, steps, lr), check=True)
     for pair in (rest[i:i + 2] for i in range(0, len(rest), 2)):
-        procs = [subprocess.Popen(command(name) + ["--train-only"], stdout=open(out / f"{name}.log", "a"),
+        procs = [subprocess.Popen(command(out, name, first, preset, steps, lr), stdout=open(out / f"{name}.log", "a"),
                                   stderr=subprocess.STDOUT) for name in pair]
         for name, proc in zip(pair, procs):
             if proc.wait() != 0:
                 raise SystemExit(f"variant {name} failed; see {out / (name + '.log')}; rerun to resume")
-        for name in pair:        # training is complete: this run only evaluates
-            with open(out / f"{name}.log", "a") as log:
-                if subprocess.run(command(name), stdout=log, stderr=subprocess.STDOUT).returncode != 0:
-                    raise SystemExit(f"variant {name} failed; see {out / (name + '.log')}; rerun to resume")
 
 
-def row(name: str, results: dict) -> list[str]:
-    s, per = results["summary"], results["per_input"]
-    xt = results["xt_response"]
-    cells = [f"`{name}`", VARIANTS[name][1]]
-    for kind in KINDS:
-        cells += [f"{s[kind]['shape_valid_fraction']:.2f}", f"{s[kind]['shape_fraction_pack']:.2f}",
-                  f"{per[kind]['min_shape_side']:.2f}", f"{s[kind]['colour_valid_fraction']:.2f}",
-                  f"{per[kind]['min_colour_side']:.2f}", "yes" if per[kind]["goal_met"] else "no"]
-    cells += [" / ".join(f"{xt[t].get('shape_response', float('nan')):.2f}" for t in xt),
-              " / ".join(f"{xt[t]['response']:.2f}" for t in xt)]
-    front = results["best_of_n"]["surface"]["albedo_front_psnr"]["mean"]
-    cells.append(f"{front:.2f}")
-    training = results["seconds"]["training"]["diffusion"]
-    cells.append(f"{training['s_per_step']:.3f}")
+def measure(out: Path, name: str, data_run: Path) -> dict:
+    """gains.json of one trained variant (generated at every gains.STEPS, surface at t = 100)."""
+    path = out / name / "gains.json"
+    if not path.is_file():
+        torch.set_num_threads(1)
+        checkpoint = out / name / "runs" / "diffusion" / "checkpoint.pt"
+        result = gains.measure_checkpoint(checkpoint, data_run, surface=True)
+        problems = gains.controls_hold(result)
+        if problems:
+            raise SystemExit(f"{name}: the instrument's controls are off: {'; '.join(problems)}")
+        config = json.loads((out / name / "runs" / "diffusion" / "config.json").read_text())
+        timing = json.loads((out / name / "runs" / "diffusion" / "training_seconds.json").read_text())
+        result["run"] = {"steps": config["train"]["max_steps"], "lr": config["train"]["lr"],
+                         "s_per_step": timing["seconds"] / max(1, timing["steps"])}
+        path.write_text(json.dumps(result, indent=1))
+    return json.loads(path.read_text())
+
+
+def row(name: str, result: dict) -> list[str]:
+    cells = [f"`{name}`", VARIANTS[name][1], str(result["run"]["steps"]), f"{result['run']['lr']:g}"]
+    for denoiser in ("generated", "surface"):
+        person, swapped = result[denoiser]["person"], result[denoiser]["type"]
+        cells += [f"{person['depth'][T]:.2f}", f"{person['normals'][T]:.2f} / {swapped['normals'][T]:.2f}",
+                  f"{person['colour'][T]:.2f}"]
+    cells.append(f"{result['run']['s_per_step']:.3f}")
     return cells
 
 
+HEADER = ["variant", "change", "steps", "lr", "x0_bar: depth gain", "normals (person / type swap)", "colour",
+          "surface: depth gain", "normals (person / type swap)", "colour", "s / step"]
+
+
 def table(out: Path) -> str:
-    header = ["variant", "change"]
-    for kind in KINDS.values():
-        header += [f"{kind}: shape valid", "pack", "min per input (plain, pack)", "colour valid",
-                   "min per input (blue, red)", "goal"]
-    header += ["x_t shape response (t = 100 / 300 / 500)", "x_t colour response",
-               "3D sample front albedo PSNR (dB, mean)", "s / step"]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines = ["| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
     missing = []
     for name in ORDER:
-        path = out / name / "results.json"
+        path = out / name / "gains.json"
         if not path.is_file():
             missing.append(name)
             continue
         lines.append("| " + " | ".join(row(name, json.loads(path.read_text()))) + " |")
-    note = (f"\nShape valid: fraction of all samples whose shape coordinate is within 0.25 of plain (0) or pack (1); "
-            f"pack: fraction with coordinate > 0.5; min per input: the smallest, over the four test inputs, of the "
-            f"fraction of that input's samples near each end; goal: every input has both shapes and both colours "
-            f"in at least {GOAL_FRACTION:.0%} of its samples.")
+    note = (f"\nGains at t = {T} (experiments/gains.py; EMA weights): 0 ignores x_t, 1 follows it exactly. "
+            "Normals: person swap / type swap (only the back normals differ: 0 when normals follow x_t only "
+            "through the depth).")
     if missing:
         note += f" Not run yet: {', '.join(missing)}."
     return "\n".join(lines) + "\n" + note + "\n"
@@ -92,13 +104,17 @@ def table(out: Path) -> str:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("out/geometry"))
-    parser.add_argument("--preset", default="full", help="experiments.ambiguity preset (ci for a quick check)")
+    parser.add_argument("--preset", default="full", help="experiments.ambiguity preset (its data and budget)")
     parser.add_argument("--variants", nargs="+", choices=ORDER, default=list(ORDER))
-    parser.add_argument("--table-only", action="store_true", help="write table.md from the runs already done")
+    parser.add_argument("--train-steps", type=int, default=None, help="override the preset's training budget")
+    parser.add_argument("--lr", type=float, default=None, help="override the preset's learning rate")
+    parser.add_argument("--table-only", action="store_true", help="write table.md from the runs already measured")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.table_only:
-        run_variants(args.out, args.preset, args.variants)
+        train_variants(args.out, args.variants, args.preset, args.train_steps, args.lr)
+        for name in args.variants:
+            measure(args.out, name, args.out / args.variants[0])
     text = table(args.out)
     (args.out / "table.md").write_text(text)
     print(text)

@@ -7,14 +7,21 @@ along the line between the two modes' observations, over the pixels where they d
 
     lambda = <x - m0, m1 - m0>_R / |m1 - m0|^2_R
 
-(colour: back albedo; shape: back normals and back depth). A sample is *valid* when both of its
+(colour: back albedo; shape: back depth). A sample is *valid* when both of its
 coordinates are within TOLERANCE of 0 or 1 (near a mode, not in between: a blurry mean scores
 0.5) and then matches the mode at the corner it is near. Everything here works on observation
 sets channels last (H, W, 14) in *analysis units* and a boolean mask (H, W): the model's
 normalised units with depth over ANALYSIS_DEPTH_SCALE_M (1 m, the first wave's normalisation;
 ``analysis_units`` converts), so that the coordinates of models trained with different
-``observations.depth_scale_m`` are the same measurement. (Lambda itself does not depend on the
-depth unit for depth alone, but the shape factor weighs normals against depth.)
+``observations.depth_scale_m`` compare (lambda itself does not depend on the unit; the distances do).
+
+Why the shape coordinate is back depth alone: on the 32 px test views the backpack changes the
+back depth on 22 of the 146 mask pixels, by 5.7-11 cm each, and the back normals mostly on the
+silhouette's rim, where a pixel flips between the torso's side and the pack's. Joined into one
+direction with depth over 1 m, the normals were 95% of |m1 - m0|^2 (the first instrument), so the
+coordinate measured rim normals and barely saw the shape. Each type is now placed by its own mode
+difference: ``REPORTED`` places the back normals along the same shape pairs, reported beside the
+depth coordinate and not used to classify.
 """
 from __future__ import annotations
 
@@ -29,8 +36,11 @@ BACK = np.r_[ALBEDO[1], NORMALS[1], DEPTHS[1]]
 FRONT = np.r_[ALBEDO[0], NORMALS[0], DEPTHS[0]]
 FACTORS = {  # factor -> (channels, mode pairs averaged into the "0" and "1" ends)
     "colour": (np.r_[ALBEDO[1]], (("plain_blue", "pack_blue"), ("plain_red", "pack_red"))),
-    "shape": (np.r_[NORMALS[1], DEPTHS[1]], (("plain_blue", "plain_red"), ("pack_blue", "pack_red"))),
+    "shape": (np.r_[DEPTHS[1]], (("plain_blue", "plain_red"), ("pack_blue", "pack_red"))),
 }
+# Placed and reported, not used to classify: the back normals along the shape factor's pairs.
+REPORTED = {"normals": (np.r_[NORMALS[1]], FACTORS["shape"][1])}
+COORDINATES = {**FACTORS, **REPORTED}
 FACTOR_VALUES = {"colour": ("blue", "red"), "shape": ("plain", "pack")}
 ANALYSIS_DEPTH_SCALE_M = 1.0
 
@@ -45,7 +55,7 @@ def analysis_units(x: np.ndarray, depth_scale_m: float) -> np.ndarray:
 
 
 def factor_ends(modes: dict[str, np.ndarray], factor: str) -> tuple[np.ndarray, np.ndarray]:
-    channels, (zero, one) = FACTORS[factor]
+    channels, (zero, one) = COORDINATES[factor]
     m0 = np.mean([modes[name][..., channels] for name in zero], axis=0)
     m1 = np.mean([modes[name][..., channels] for name in one], axis=0)
     return m0, m1
@@ -58,8 +68,9 @@ def factor_region(modes: dict[str, np.ndarray], mask: np.ndarray, factor: str) -
 
 
 def coordinate(x: np.ndarray, modes: dict[str, np.ndarray], mask: np.ndarray, factor: str) -> float:
-    """lambda of one observation set x (H, W, 14) for one factor (see the module docstring)."""
-    channels, _ = FACTORS[factor]
+    """lambda of one observation set x (H, W, 14) for one factor, or for a REPORTED type (see the
+    module docstring)."""
+    channels, _ = COORDINATES[factor]
     m0, m1 = factor_ends(modes, factor)
     region = factor_region(modes, mask, factor)
     if not region.any():

@@ -22,23 +22,32 @@ from . import claims
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_seed(preset: str, seed: int, out: Path) -> dict:
+def run_seed(preset: str, seed: int, out: Path, data_from: Path | None = None) -> dict:
+    """One seed's run; ``data_from``: an earlier seed's run whose rendered data it shares (the data
+    do not depend on the seed)."""
     results = out / "results.json"
     if not results.is_file():
+        extra = ["--data-from", str(data_from.resolve())] if data_from is not None else []
         subprocess.run([sys.executable, "-m", "experiments.ambiguity", "--preset", preset, "--seed", str(seed),
-                        "--out", str(out)], cwd=ROOT, check=True)
+                        "--out", str(out), *extra], cwd=ROOT, check=True)
     return json.loads(results.read_text())
 
 
 def table(rows: dict[int, dict]) -> str:
-    names = list(next(iter(rows.values()))["figures"])
-    lines = ["| seed | CPU | wall s | " + " | ".join(names) + " |", "|---" * (len(names) + 3) + "|"]
-    for seed, row in rows.items():
-        lines.append(f"| {seed} | {row['cpu_model']} | {row['wall_s']:.0f} | "
-                     + " | ".join(f"{row['figures'][n]:.3f}" for n in names) + " |")
-    for label, pick in (("min", min), ("mean", lambda v: sum(v) / len(v)), ("max", max)):
-        lines.append(f"| {label} | | {pick([r['wall_s'] for r in rows.values()]):.0f} | "
-                     + " | ".join(f"{pick([r['figures'][n] for r in rows.values()]):.3f}" for n in names) + " |")
+    """One row per figure (they are many), one column per seed, then min / mean / max; the target
+    of the full preset where the figure has one."""
+    seeds = list(rows)
+    lines = ["| figure | target | " + " | ".join(f"seed {s}" for s in seeds) + " | min | mean | max |",
+             "|---|---|" + "---|" * (len(seeds) + 3)]
+    lines.append("| CPU | | " + " | ".join(rows[s]["cpu_model"] for s in seeds) + " | | | |")
+    lines.append("| wall s | | " + " | ".join(f"{rows[s]['wall_s']:.0f}" for s in seeds) + " | | | |")
+    for name in next(iter(rows.values()))["figures"]:
+        values = [rows[s]["figures"][name] for s in seeds]
+        target = " ".join(map(str, claims.TARGETS[name])) if name in claims.TARGETS else ""
+        lines.append(f"| {name} | {target} | " + " | ".join(f"{v:.3f}" for v in values)
+                     + f" | {min(values):.3f} | {sum(values) / len(values):.3f} | {max(values):.3f} |")
+    lines += ["", "Targets missed: " + ("; ".join(f"seed {s}: {', '.join(rows[s]['misses'])}" for s in seeds
+                                                 if rows[s]["misses"]) or "none")]
     return "\n".join(lines) + "\n"
 
 
@@ -50,9 +59,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     rows = {}
     for seed in args.seeds:
-        results = run_seed(args.preset, seed, args.out / f"seed_{seed}")
+        first = args.out / f"seed_{args.seeds[0]}"
+        results = run_seed(args.preset, seed, args.out / f"seed_{seed}", None if seed == args.seeds[0] else first)
         rows[seed] = {"cpu_model": results["machine"]["cpu_model"], "wall_s": results["seconds"]["this_run_total"],
                       "figures": claims.figures(results), "machine": results["machine"]}
+        rows[seed]["misses"] = claims.target_misses(rows[seed]["figures"])
     (args.out / "spread.json").write_text(json.dumps(rows, indent=1))
     (args.out / "spread.md").write_text(table(rows))
     print(table(rows))

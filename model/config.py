@@ -42,6 +42,7 @@ class ObservationConfig:
     depth: bool = True                   # diffuse D^F (and D^B)
     back: bool = True                    # the back maps too (False: front only)
     loss_average: str = "type"           # "type": albedo, normals, depth weigh equally in x0 losses; "channel": per channel
+    depth_loss_weight: float = 1.0       # multiplies the depth channels' weights in the x0 losses (after loss_average)
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,8 @@ class DiffusionConfig:
     deterministic: bool = False          # ablation (PHORHUM-like): no diffusion input, x_t = 0 and t = T always
     loss_weighting: str = "none"         # x0 losses over t: "none" (the paper) or "min_snr" (Hang et al. 2023: min(SNR_t, gamma) / gamma)
     min_snr_gamma: float = 5.0           # gamma of "min_snr"
+    low_t_fraction: float = 0.0          # share of training draws of t from U{1..low_t_max} instead of U{1..T} (the paper: 0)
+    low_t_max: int = 300                 # the low range's end
 
 
 @dataclass(frozen=True)
@@ -91,7 +94,7 @@ class TrainConfig:
     weight_decay: float = 0.0            # AdamW
     warmup_steps: int = 50               # linear warm-up to lr
     max_steps: int = 300                 # total optimiser steps
-    grad_clip: float = 1.0               # global gradient-norm clip
+    grad_clip: float = 1.0               # global gradient-norm clip; 0: none (the paper mentions none)
     ema_decay: float = 0.999             # EMA of the weights (used for sampling)
     checkpoint_every: int = 100          # steps between atomic checkpoints
     log_every: int = 10                  # steps between JSONL log lines
@@ -181,9 +184,18 @@ def _override(cls, base, values: dict, where: str):
 def _check(cfg: Config, where: str) -> Config:
     if cfg.diffusion.loss_weighting not in ("none", "min_snr"):
         raise ConfigError(f"{where}.diffusion.loss_weighting: {cfg.diffusion.loss_weighting!r} is not 'none' or 'min_snr'")
+    dc = cfg.diffusion
+    if not 0.0 <= dc.low_t_fraction <= 1.0:
+        raise ConfigError(f"{where}.diffusion.low_t_fraction: must be in [0, 1], got {dc.low_t_fraction}")
+    if not 1 <= dc.low_t_max <= dc.timesteps:
+        raise ConfigError(f"{where}.diffusion.low_t_max: must be in 1..timesteps ({dc.timesteps}), got {dc.low_t_max}")
+    if not cfg.train.grad_clip >= 0:
+        raise ConfigError(f"{where}.train.grad_clip: must be >= 0 (0: no clipping), got {cfg.train.grad_clip}")
     obs = cfg.observations
     if obs.loss_average not in ("type", "channel"):
         raise ConfigError(f"{where}.observations.loss_average: {obs.loss_average!r} is not 'type' or 'channel'")
+    if not obs.depth_loss_weight >= 0:
+        raise ConfigError(f"{where}.observations.depth_loss_weight: must be >= 0, got {obs.depth_loss_weight}")
     if not obs.depth_scale_m > 0:
         raise ConfigError(f"{where}.observations.depth_scale_m: must be > 0, got {obs.depth_scale_m}")
     if not (obs.albedo or obs.normals or obs.depth):

@@ -40,8 +40,17 @@ class Diffusion:
         return self.alphas_cumprod.to(t.device)[t - 1].float()
 
     def sample_t(self, batch: int, generator: torch.Generator | None = None, device=None) -> torch.Tensor:
-        """t ~ U{1, ..., T}."""
-        return torch.randint(1, self.T + 1, (batch,), generator=generator, device=device)
+        """Training timesteps: t ~ U{1, ..., T} (the paper), or with probability ``low_t_fraction``
+        t ~ U{1, ..., low_t_max} instead (docs/ambiguity.md: the low-noise steps are the only ones
+        in which x_t shows a small difference such as a backpack's depth, and at U{1..T} a batch of
+        two rarely holds one). The uniform draws come first, so low_t_fraction = 0 draws exactly
+        what it always did."""
+        t = torch.randint(1, self.T + 1, (batch,), generator=generator, device=device)
+        if self.cfg.low_t_fraction > 0:
+            low = torch.randint(1, self.cfg.low_t_max + 1, (batch,), generator=generator, device=device)
+            pick = torch.rand(batch, generator=generator, device=device) < self.cfg.low_t_fraction
+            t = torch.where(pick, low, t)
+        return t
 
     def q_sample(self, x0: torch.Tensor, t: torch.Tensor, mask: torch.Tensor,
                  noise: torch.Tensor | None = None) -> torch.Tensor:

@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from .config import Config
 from .diffhuman import DiffHuman
 from .diffusion import Diffusion
-from .normalise import ALBEDO, NORMALS, SCENE_HALF_EXTENT_M, TYPES, observed_channels
+from .normalise import ALBEDO, DEPTHS, NORMALS, SCENE_HALF_EXTENT_M, TYPES, observed_channels
 from .tracing import pixel_rays
 
 TERMS = ("vlb_render", "vlb_generate", "shaded_render", "shaded_generate", "surface_sdf", "surface_albedo",
@@ -32,16 +32,21 @@ def x0_channel_weights(obs) -> torch.Tensor:
 
     "type": each observed type (albedo, normals, depth; front and back together) weighs the same,
     split evenly over its channels, so the 2 depth channels count as much as the 6 albedo ones.
-    "channel": every observed channel the same (the first wave: depth was 2/14 of the loss)."""
+    "channel": every observed channel the same (the first wave: depth was 2/14 of the loss).
+    ``depth_loss_weight`` then scales the depth channels (1: as above). With depth over a smaller
+    unit, (unit / 0.25 m)^2 gives back the squared errors of depth over 0.25 m: the unit sets how
+    clearly x_t shows depth, this weight what depth errors cost (docs/ambiguity.md)."""
     keep = observed_channels(obs)
     weights = torch.zeros(14)
     if obs.loss_average == "channel":
         weights[torch.from_numpy(keep)] = 1.0 / keep.sum()
-        return weights
-    groups = [[c for s in slices for c in range(s.start, s.stop) if keep[c]] for slices in TYPES.values()]
-    groups = [g for g in groups if g]
-    for group in groups:
-        weights[group] = 1.0 / (len(groups) * len(group))
+    else:
+        groups = [[c for s in slices for c in range(s.start, s.stop) if keep[c]] for slices in TYPES.values()]
+        groups = [g for g in groups if g]
+        for group in groups:
+            weights[group] = 1.0 / (len(groups) * len(group))
+    for s in DEPTHS:
+        weights[s] *= obs.depth_loss_weight
     return weights
 
 

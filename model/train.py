@@ -123,7 +123,8 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
                 total = weighted_total(losses, cfg)
                 optimizer.zero_grad(set_to_none=True)
                 total.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+                # grad_clip 0: no clipping (the paper mentions none); the norm is logged either way.
+                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip or math.inf)
                 optimizer.step()
                 ema.update(model, step)
                 step += 1

@@ -89,3 +89,14 @@ def test_a_first_wave_checkpoint_config_is_refused_with_the_reason(tmp_path):
     torch.save(state, tmp_path / CHECKPOINT)
     with pytest.raises(ConfigError, match="lacks config.observations"):
         train(tiny(), tmp_path / "no_shards_needed", tmp_path, resume=True, progress=False)
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("low_t_fraction", 1.5, "low_t_fraction: must be in \\[0, 1\\]"),
+    ("low_t_max", 0, "low_t_max: must be in 1..timesteps"),
+    ("low_t_max", 1001, "low_t_max: must be in 1..timesteps"),
+])
+def test_low_t_settings_out_of_range_are_refused_with_the_key(key, value, message):
+    from model.config import ConfigError, apply_overrides, tiny
+    with pytest.raises(ConfigError, match=message):
+        apply_overrides(tiny(), {"diffusion": {key: value}}, "run.toml")

@@ -102,3 +102,24 @@ def test_sample_t_is_uniform_on_one_to_T():
     # every decile of {1..T} holds a tenth of the draws (binomial, 5 sigma)
     deciles = counts[1:].reshape(10, -1).sum(dim=1).double() / n
     assert torch.all((deciles - 0.1).abs() < 5 * math.sqrt(0.1 * 0.9 / n))
+
+
+def test_low_t_fraction_mixes_a_low_range_into_the_draws():
+    """t ~ U{1..T} with probability 1 - f, U{1..low_t_max} with probability f: the density below
+    low_t_max is f / low_t_max + (1 - f) / T per timestep, above it (1 - f) / T."""
+    f, low, n = 0.5, 300, 400_000
+    diffusion = Diffusion(DiffusionConfig(low_t_fraction=f, low_t_max=low))
+    t = diffusion.sample_t(n, torch.Generator().manual_seed(2))
+    assert int(t.min()) == 1 and int(t.max()) == T
+    share_low = float((t <= low).double().mean())
+    expected = f + (1 - f) * low / T
+    assert share_low == pytest.approx(expected, abs=5 * math.sqrt(expected * (1 - expected) / n))
+    # above low_t_max the draws are the uniform part alone: flat, (1 - f) / T per timestep
+    counts = torch.bincount(t, minlength=T + 1)[low + 1:].double() / n
+    assert float(counts.mean()) == pytest.approx((1 - f) / T, rel=0.01)
+
+
+def test_low_t_fraction_zero_draws_what_the_paper_does():
+    plain = Diffusion(DiffusionConfig()).sample_t(64, torch.Generator().manual_seed(3))
+    mixed = Diffusion(DiffusionConfig(low_t_fraction=0.0, low_t_max=10)).sample_t(64, torch.Generator().manual_seed(3))
+    assert torch.equal(plain, mixed)

@@ -52,9 +52,9 @@ def test_foreground_patches_stay_in_the_image_and_touch_the_foreground():
 
 
 class _Obs:
-    def __init__(self, albedo=True, normals=True, depth=True, back=True, loss_average="type"):
+    def __init__(self, albedo=True, normals=True, depth=True, back=True, loss_average="type", depth_loss_weight=1.0):
         self.albedo, self.normals, self.depth, self.back = albedo, normals, depth, back
-        self.loss_average = loss_average
+        self.loss_average, self.depth_loss_weight = loss_average, depth_loss_weight
 
 
 def test_x0_channel_weights_by_hand():
@@ -71,6 +71,9 @@ def test_x0_channel_weights_by_hand():
     expected[12] = 1 / 3                           # D^F
     torch.testing.assert_close(front, expected)
     assert float(losses.x0_channel_weights(_Obs(normals=False)).sum()) == pytest.approx(1.0)
+    # depth_loss_weight scales the depth channels only: 1/16 of 1/6 each, the rest as before
+    scaled = losses.x0_channel_weights(_Obs(depth_loss_weight=1 / 16)).tolist()
+    assert scaled[:12] == [pytest.approx(1 / 18)] * 12 and scaled[12:] == [pytest.approx(1 / 96)] * 2
 
 
 def test_masked_x0_mse_weighs_each_channel_over_the_foreground():
