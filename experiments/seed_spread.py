@@ -41,11 +41,13 @@ def table(rows: dict[int, dict]) -> str:
              "|---|---|" + "---|" * (len(seeds) + 3)]
     lines.append("| CPU | | " + " | ".join(rows[s]["cpu_model"] for s in seeds) + " | | | |")
     lines.append("| wall s | | " + " | ".join(f"{rows[s]['wall_s']:.0f}" for s in seeds) + " | | | |")
-    for name in next(iter(rows.values()))["figures"]:
-        values = [rows[s]["figures"][name] for s in seeds]
+    names = list(dict.fromkeys(name for s in seeds for name in rows[s]["figures"]))
+    for name in names:   # a diffusion-only seed lacks the deterministic ablation's figures: "-"
+        values = [rows[s]["figures"].get(name) for s in seeds]
+        known = [v for v in values if v is not None]
         target = " ".join(map(str, claims.TARGETS[name])) if name in claims.TARGETS else ""
-        lines.append(f"| {name} | {target} | " + " | ".join(f"{v:.3f}" for v in values)
-                     + f" | {min(values):.3f} | {sum(values) / len(values):.3f} | {max(values):.3f} |")
+        lines.append(f"| {name} | {target} | " + " | ".join("-" if v is None else f"{v:.3f}" for v in values)
+                     + f" | {min(known):.3f} | {sum(known) / len(known):.3f} | {max(known):.3f} |")
     lines += ["", "Targets missed: " + ("; ".join(f"seed {s}: {', '.join(rows[s]['misses'])}" for s in seeds
                                                  if rows[s]["misses"]) or "none")]
     return "\n".join(lines) + "\n"

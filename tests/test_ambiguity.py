@@ -7,12 +7,14 @@ Asserted:
   differ: exact by construction;
 - the instrument's controls read what they must (copy 1, ignore 0, depth-only copy: depth 1,
   normals 0, colour 0) on this run's own people, pairs and draws: exact by construction;
-- h's x0_bar follows the backpack's depth in x_t: generated depth gain at t = 100 at least
-  MIN_DEPTH_GAIN (seen SEEN_DEPTH_GAIN over the study's seeds);
+- h's x0_bar and the rendered surface follow the backpack's depth in x_t: depth gains at t = 100
+  at least MIN_DEPTH_GAIN (x0_bar; seen 0.36 and 0.47 on the study's two seeds) and
+  MIN_SURFACE_DEPTH_GAIN (surface; seen 0.39 and 0.33), about half of the smallest seen;
 - final only is at least MIN_SPEEDUP times faster per sample than render every step and its
   back-albedo error to the nearest mode at most ALBEDO_TOLERANCE above every step's.
-Reported, not asserted, because 800 steps do not show it on every seed: that the generator
-follows the back colour and that samples cover both colour modes (the full preset's claim).
+Reported, not asserted, because 800 steps do not show it on any seed of the study: that the
+generator follows the back colour (gains 0.014, -0.003) and that samples cover both colour modes
+(none near either); that is the full preset's claim.
 """
 from __future__ import annotations
 
@@ -27,11 +29,11 @@ import pytest
 from experiments import claims
 
 ROOT = Path(__file__).resolve().parents[1]
-TIMEOUT_S = 1800
+TIMEOUT_S = 2400                    # ~450 s alone, ~650 s beside one busy process (docs/ambiguity.md)
 MIN_SPEEDUP = 5.0
 ALBEDO_TOLERANCE = 0.05             # RMSE in albedo units ([0, 1])
-MIN_DEPTH_GAIN = 0.05
-SEEN_DEPTH_GAIN = "n/a"
+MIN_DEPTH_GAIN = 0.2
+MIN_SURFACE_DEPTH_GAIN = 0.15
 
 
 @pytest.fixture(scope="module")
@@ -73,8 +75,9 @@ def test_the_instruments_controls_read_one_zero_and_depth_only(results):
 
 
 @pytest.mark.slow
-def test_the_generator_follows_the_backpacks_depth_in_x_t(figures):
+def test_generator_and_surface_follow_the_backpacks_depth_in_x_t(figures):
     assert figures["gain_generated_depth"] >= MIN_DEPTH_GAIN, figures
+    assert figures["gain_surface_depth"] >= MIN_SURFACE_DEPTH_GAIN, figures
 
 
 @pytest.mark.slow
