@@ -29,7 +29,7 @@ import pytest
 from experiments import claims
 
 ROOT = Path(__file__).resolve().parents[1]
-TIMEOUT_S = 2400                    # ~450 s alone, ~650 s beside one busy process (docs/ambiguity.md)
+TIMEOUT_S = 2400                    # 468 s beside one busy process on a 2-core EPYC (docs/ambiguity.md)
 MIN_SPEEDUP = 5.0
 ALBEDO_TOLERANCE = 0.05             # RMSE in albedo units ([0, 1])
 MIN_DEPTH_GAIN = 0.2
