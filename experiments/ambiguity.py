@@ -394,7 +394,7 @@ def best_of_n_table(per_case: dict, kind: str) -> dict:
     return table
 
 
-SURFACE_GAIN_STEPS = (100,)    # the rendered surface's gains: one t (each is 192 renders of 8 views)
+SURFACE_GAIN_STEPS = (100,)    # the rendered surface's gains: one t (each t is 24 traces of 8 views)
 
 
 def xt_gains(model, cfg, conds: dict, preset: Preset) -> dict:

@@ -82,9 +82,9 @@ def controls(diffusion: Diffusion) -> dict[str, Denoiser]:
         return torch.zeros_like(x_t)
 
     def copy_depth(x_t, image, t):
-        out = torch.zeros_like(x_t)
+        copied, out = copy(x_t, image, t), torch.zeros_like(x_t)
         for s in DEPTHS:
-            out[:, s] = copy(x_t, image, t)[:, s]
+            out[:, s] = copied[:, s]
         return out
     return {"copy": copy, "ignore": ignore, "copy_depth": copy_depth}
 
