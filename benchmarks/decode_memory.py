@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/decode_memory.py --before bd7a153    # and the same stages on an older commit
     .venv/bin/python benchmarks/decode_memory.py --json out/bench/decode_memory.json
 
-Makes its inputs in a temporary folder (or --work): the procedural person of dataprep.synth
+Makes its inputs in a temporary folder (or --work): the procedural person of dataprep.synth.procedural
 with its atlas scaled to a genuine 8192x8192 RGB PNG (nearest-neighbour, so its UVs still hit
 their cells, plus per-row noise), a 16384x8192 float32 RGB EXR (ZIP) written with OpenEXR, and
 the 64-px one-view job below. Every stage runs in a fresh Python process whose peak resident
@@ -59,7 +59,7 @@ import sys
 import numpy as np, OpenEXR
 from pathlib import Path
 from PIL import Image
-from dataprep.synth import write_synth_person
+from dataprep.synth.procedural import write_synth_person
 root = Path(sys.argv[1])
 for name in ("small_a", "small_b"):
     write_synth_person(root / "scans_small" / name, seed=len(name))
@@ -84,17 +84,17 @@ with OpenEXR.File({{"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scan
 # name -> (what it measures, code run with argv[1] = the work folder). Each ends by printing
 # one JSON line (extra facts); a stage the tree cannot run prints {"missing": reason}.
 STAGES = {
-    "import": ("import dataprep.scans, dataprep.hdri, dataprep.inputs (reference)", """
-import dataprep.scans, dataprep.hdri, dataprep.inputs
+    "import": ("import dataprep.inputs.scans, dataprep.inputs.hdri, dataprep.inputs.inventory (reference)", """
+import dataprep.inputs.scans, dataprep.inputs.hdri, dataprep.inputs.inventory
 print(json.dumps({}))
 """),
     "read_texture": ("scans.read_texture of the 8192^2 PNG", """
-from dataprep.scans import read_texture
+from dataprep.inputs.scans import read_texture
 texture, _ = read_texture(work / "scans_8k" / "big" / "albedo.png")
 print(json.dumps({"shape": list(texture.shape), "dtype": str(texture.dtype), "decoded_bytes": texture.nbytes}))
 """),
     "load_scan": ("scans.load_scan of the 8192^2-texture scan", """
-from dataprep.scans import discover_scans, load_scan
+from dataprep.inputs.scans import discover_scans, load_scan
 scan = load_scan(discover_scans(work / "scans_8k")[0])
 print(json.dumps({"decoded_bytes": scan.texture.nbytes}))
 """),
@@ -104,19 +104,19 @@ code = cli(["render", "--scans", str(work / "scans_8k"), "--job", str(work / "jo
 print(json.dumps({"exit": code, **manifest(work / "out_8k")}))
 """),
     "load_environment": ("hdri.load_environment of the 16384x8192 EXR", """
-from dataprep.hdri import load_environment
+from dataprep.inputs.hdri import load_environment
 env = load_environment(work / "hdri_16k" / "huge.exr")
 print(json.dumps({"decoded_bytes": env.radiance.nbytes, "mean_luminance": env.mean_luminance}))
 """),
     "check_environment": ("hdri.check_environment of the 16384x8192 EXR (validation only)", """
-import dataprep.hdri as hdri
+import dataprep.inputs.hdri as hdri
 if not hasattr(hdri, "check_environment"):
     print(json.dumps({"missing": "no hdri.check_environment"}))
 else:
     print(json.dumps({"mean_luminance": hdri.check_environment(work / "hdri_16k" / "huge.exr")}))
 """),
     "check_hdris": ("inputs.check_hdris of the 16384x8192 EXR (what the main process runs)", """
-from dataprep.inputs import check_hdris
+from dataprep.inputs.inventory import check_hdris
 check, = check_hdris([work / "hdri_16k" / "huge.exr"])
 print(json.dumps({"problem": check.problem}))
 """),

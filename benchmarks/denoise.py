@@ -4,10 +4,10 @@
     .venv/bin/python benchmarks/denoise.py --resolution 128 --reference-spp 1024 --scenes 1 --no-cycles --no-pipeline
     .venv/bin/python benchmarks/denoise.py --json out/bench/denoise.json --figure docs/images/denoise_error_vs_time.png
 
-Scenes: CesiumMan (../shared/assets) and the synthetic person (dataprep.synth, seed 0), each under
+Scenes: CesiumMan (../shared/assets) and the synthetic person (dataprep.synth.procedural, seed 0), each under
 both bundled HDRIs, one camera at yaw 30 degrees. For each scene:
 - a reference RGB at --reference-spp (multijitter; cached under --cache, keyed by every setting);
-- for each spp in SPPS, raw and denoised (dataprep.denoise, the job's `denoise = "oidn"`): relMSE in
+- for each spp in SPPS, raw and denoised (dataprep.render.denoise, the job's `denoise = "oidn"`): relMSE in
   linear HDR inside the pixel-centre mask, over every pixel the reference covers (alpha > 0), in the
   interior (2 px inside the mask) and in the silhouette band (covered, not interior); PSNR / SSIM of the model's
   conditioning image (model.normalise.tone_map, [-1, 1], data range 2) over the same pixels; seconds
@@ -41,21 +41,21 @@ from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # peers.py / render_stages.py beside this file
 
-from dataprep.denoise import (covered_box, covered_colour, denoise_rgba, guides_from_maps, oidn_filter,  # noqa: E402
+from dataprep.render.denoise import (covered_box, covered_colour, denoise_rgba, guides_from_maps, oidn_filter,  # noqa: E402
                               oidn_version)
-from dataprep.example import Lighting, render_example  # noqa: E402
-from dataprep.exr import encode_example, exr_threads  # noqa: E402
-from dataprep.hdri import load_environment  # noqa: E402
-from dataprep.observe import observe  # noqa: E402
-from dataprep.scene import bounding_sphere, build_scene  # noqa: E402
-from dataprep.shade import shade  # noqa: E402
-from dataprep.synth import write_synth_person  # noqa: E402
+from dataprep.render.example import Lighting, render_example  # noqa: E402
+from dataprep.format.exr import encode_example, exr_threads  # noqa: E402
+from dataprep.inputs.hdri import load_environment  # noqa: E402
+from dataprep.render.observe import observe  # noqa: E402
+from dataprep.render.scene import bounding_sphere, build_scene  # noqa: E402
+from dataprep.render.shade import shade  # noqa: E402
+from dataprep.synth.procedural import write_synth_person  # noqa: E402
 from dataprep.variant import mitsuba  # noqa: E402
-from dataprep.views import ViewSettings, camera_for, prepare_scan  # noqa: E402
+from dataprep.render.views import ViewSettings, camera_for, prepare_scan  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ROOT.parent / "shared" / "assets"
-# Multijitter takes full grids only (dataprep.shade.check_sampler): 30 and 132 stand for 32 and 128;
+# Multijitter takes full grids only (dataprep.render.shade.check_sampler): 30 and 132 stand for 32 and 128;
 # 24 (4 x 6) is where the denoised error first reached raw 64 spp's on every scene.
 SPPS = (4, 8, 16, 24, 30, 64, 132)
 BASELINE_SPP = 64
@@ -333,7 +333,7 @@ def cycles_at_equal_error(scene: Scene, target: float, reference_spp: int, cache
 def pipeline(chosen_spp: int, views: int) -> dict:
     """paper_512.toml through dataprep's shard renderer, as it was and at the chosen default."""
     import render_stages
-    from dataprep.jobs import load_job
+    from dataprep.jobs.spec import load_job
 
     job = load_job(ROOT / "render_jobs" / "paper_512.toml")
     variants = {"raw 64 spp": dataclasses.replace(job.render, spp=BASELINE_SPP, denoise="none"),

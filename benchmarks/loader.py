@@ -21,11 +21,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from dataprep.exr import decode_example
-from dataprep.execute import run_job
-from dataprep.jobs import load_job
-from dataprep.shards import decode_members, decode_npz, iter_members
-from dataprep.synth import write_synth_hdri, write_synth_person
+from dataprep.format.exr import decode_example
+from dataprep.jobs.execute import run_job
+from dataprep.jobs.spec import load_job
+from dataprep.format.shards import decode_members, decode_npz, iter_members
+from dataprep.synth.procedural import write_synth_hdri, write_synth_person
 from model.config import paper
 from model.data import example_tensors, make_loader
 

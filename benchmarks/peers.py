@@ -28,22 +28,22 @@ from pathlib import Path
 
 import numpy as np
 
-from dataprep.example import Lighting, render_example
-from dataprep.hdri import load_environment
-from dataprep.normals import shading_normals
-from dataprep.observe import observe
-from dataprep.points import texture_lookup
-from dataprep.scene import bounding_sphere, build_scene
-from dataprep.shade import shade
-from dataprep.timing import Timings
+from dataprep.render.example import Lighting, render_example
+from dataprep.inputs.hdri import load_environment
+from dataprep.inputs.normals import shading_normals
+from dataprep.render.observe import observe
+from dataprep.render.points import texture_lookup
+from dataprep.render.scene import bounding_sphere, build_scene
+from dataprep.render.shade import shade
+from dataprep.render.timing import Timings
 from dataprep.variant import mitsuba
-from dataprep.views import ViewSettings, camera_for, prepare_scan
+from dataprep.render.views import ViewSettings, camera_for, prepare_scan
 
 ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ROOT.parent / "shared" / "assets"
 BLENDER_PYTHON = ROOT / ".venv-blender" / "bin" / "python"
 CYCLES_SCRIPT = ROOT / "benchmarks" / "cycles_render.py"
-MAX_DEPTH = 8  # dataprep.scene.build_scene's default path length
+MAX_DEPTH = 8  # dataprep.render.scene.build_scene's default path length
 TARGET_SPEEDUP = 3.5
 
 
@@ -51,7 +51,7 @@ TARGET_SPEEDUP = 3.5
 def write_job(tmp: Path, scan, camera, environment, rotation_deg: float, scale: float, spp: int,
               seeds: list[int], passes: bool, name: str, constant_radiance: float | None = None) -> Path:
     """The job for cycles_render.py: our scene as arrays, so Blender gets exactly what Mitsuba gets."""
-    # Our shading normals on our crease-split mesh (dataprep/normals.py), as Mitsuba gets them.
+    # Our shading normals on our crease-split mesh (dataprep/inputs/normals.py), as Mitsuba gets them.
     normals = shading_normals(scan.vertices, scan.faces)
     scan = normals.split(scan)
     arrays = {"vertices": scan.vertices, "faces": scan.faces, "normals": normals.normals}

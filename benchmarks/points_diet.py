@@ -5,11 +5,11 @@
 
 paper_512.toml's [points] (16,384 surface points, 2 x 8,192 Gaussian near points, 2,048 uniform)
 on its own cameras and seeds, for CesiumMan (../shared/assets) and the synthetic person
-(dataprep.synth, seed 0), in one process with nothing beside it. Milliseconds per example are
+(dataprep.synth.procedural, seed 0), in one process with nothing beside it. Milliseconds per example are
 medians over views x repeats; every option is timed inside the same loop over views as today's
 code, so a busy neighbour slows both alike.
 
-- *today*: ``today_sample`` below, the per-example code of dataprep/points.py before this change
+- *today*: ``today_sample`` below, the per-example code of dataprep/render/points.py before this change
   (fast winding number at libigl's default accuracy 2, queries in the points' own order, 2-D
   texture gather) and ``today_npz`` (every member deflated); split into its parts for the profile.
 - option 1, the winding number's ``accuracy_scale`` (smaller = faster, less exact), with and
@@ -42,17 +42,17 @@ from pathlib import Path
 
 import numpy as np
 
-from dataprep.hdri import discover_hdris
-from dataprep.jobs import load_job
-from dataprep.normals import shading_normals
-from dataprep.plan import make_plan
-from dataprep.points import (POINT_ARRAYS, WINDING_ACCURACY, WINDING_RECHECK_ACCURACY, WINDING_RECHECK_BAND,
+from dataprep.inputs.hdri import discover_hdris
+from dataprep.jobs.spec import load_job
+from dataprep.inputs.normals import shading_normals
+from dataprep.jobs.plan import make_plan
+from dataprep.render.points import (POINT_ARRAYS, WINDING_ACCURACY, WINDING_RECHECK_ACCURACY, WINDING_RECHECK_BAND,
                              PointSampler, _barycentric, texture_lookup)
-from dataprep.scans import discover_scans
-from dataprep.scene import bounding_sphere
-from dataprep.shards import NPZ_STORED, decode_npz, encode_npz
-from dataprep.synth import write_synth_person
-from dataprep.worker import _camera, _prepare
+from dataprep.inputs.scans import discover_scans
+from dataprep.render.scene import bounding_sphere
+from dataprep.format.shards import NPZ_STORED, decode_npz, encode_npz
+from dataprep.synth.procedural import write_synth_person
+from dataprep.jobs.worker import _camera, _prepare
 
 ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ROOT.parent / "shared" / "assets"
@@ -62,7 +62,7 @@ HOLE_BAND = 0.1           # |exact w - 0.5| below this (outside the surface band
 HOLES, HOLE_RADIUS_M = 4, 0.04
 
 
-# --- today's code (dataprep/points.py and shards.encode_npz before this change), the reference ---
+# --- today's code (dataprep/render/points.py and shards.encode_npz before this change), the reference ---
 
 def texture_lookup_2d(texture, uv):
     """Today's texture lookup: the same bilinear filter, texels gathered with a 2-D fancy index."""
@@ -346,7 +346,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--job", type=Path, default=ROOT / "render_jobs" / "paper_512.toml")
     parser.add_argument("--scans", nargs="+", default=["CesiumMan", "synthetic"],
-                        help="'synthetic' (dataprep.synth, seed 0) or a folder name under ../shared/assets/scans")
+                        help="'synthetic' (dataprep.synth.procedural, seed 0) or a folder name under ../shared/assets/scans")
     parser.add_argument("--hdri", type=Path, default=ASSETS / "hdri")
     parser.add_argument("--views", type=int, default=8, help="views per scan, timed and label-checked")
     parser.add_argument("--repeats", type=int, default=3, help="timing passes over the views")

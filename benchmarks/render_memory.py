@@ -5,7 +5,7 @@
 
 Renders the job in this process (`--workers 0`: the process is the one worker, never recycled,
 so a leak cannot hide behind worker recycling), one scan per shard, so every scan builds and
-drops its own Mitsuba scene, as a real job does. Scans are procedural people (dataprep.synth,
+drops its own Mitsuba scene, as a real job does. Scans are procedural people (dataprep.synth.procedural,
 10 distinct seeds, each copied under 10 scan ids: every scan id is loaded, cleaned and rendered
 from scratch). A thread samples VmRSS from /proc/self/status every 50 ms; the report gives the
 peak RSS of each tenth of the job. Target: the last tenth's peak within +-10% of the second
@@ -22,9 +22,9 @@ import threading
 import time
 from pathlib import Path
 
-from dataprep.execute import run_job
-from dataprep.jobs import load_job
-from dataprep.synth import write_synth_hdri, write_synth_person
+from dataprep.jobs.execute import run_job
+from dataprep.jobs.spec import load_job
+from dataprep.synth.procedural import write_synth_hdri, write_synth_person
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -25,18 +25,18 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from dataprep.cameras import framed_camera
-from dataprep.clean import clean_scan
-from dataprep.example import Lighting, render_example
-from dataprep.hdri import load_environment
-from dataprep.jobs import load_job
-from dataprep.normals import shading_normals
-from dataprep.points import PointSampler
-from dataprep.scene import bounding_sphere, build_scene
-from dataprep.synth import write_synth_person
-from dataprep.timing import Timings
-from dataprep.views import prepare_scan
-from dataprep.worker import _encode
+from dataprep.render.cameras import framed_camera
+from dataprep.inputs.clean import clean_scan
+from dataprep.render.example import Lighting, render_example
+from dataprep.inputs.hdri import load_environment
+from dataprep.jobs.spec import load_job
+from dataprep.inputs.normals import shading_normals
+from dataprep.render.points import PointSampler
+from dataprep.render.scene import bounding_sphere, build_scene
+from dataprep.synth.procedural import write_synth_person
+from dataprep.render.timing import Timings
+from dataprep.render.views import prepare_scan
+from dataprep.jobs.worker import _encode
 
 from render_stages import ASSETS, ROOT, stage_breakdown  # this folder is on sys.path when run as a script
 

@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/render_stages.py --views 8            # quicker: 8 views per scan (load amortised over 8)
     .venv/bin/python benchmarks/render_stages.py --json out/bench/stages.json
 
-Runs `dataprep render`'s own shard renderer (dataprep.worker.render_shard) in this process on
+Runs `dataprep render`'s own shard renderer (dataprep.jobs.worker.render_shard) in this process on
 one scan, one shard, so the numbers are the pipeline's, not a re-implementation's. Per example:
 scan load + clean + scene build amortised over the scan's views, shaded RGB, geometry maps (mask,
 front and back albedo, normals and depth: one wavefront), point samples and encoding (EXR + npz +
@@ -27,15 +27,15 @@ import tempfile
 import time
 from pathlib import Path
 
-from dataprep.jobs import load_job
-from dataprep.plan import make_plan
-from dataprep.scans import discover_scans
-from dataprep.synth import write_synth_person
-from dataprep.hdri import discover_hdris, hdri_id, load_environment
-from dataprep.scene import bounding_sphere, build_scene
-from dataprep.observe import observe
-from dataprep.shade import shade
-from dataprep.worker import _camera, _prepare, render_shard
+from dataprep.jobs.spec import load_job
+from dataprep.jobs.plan import make_plan
+from dataprep.inputs.scans import discover_scans
+from dataprep.synth.procedural import write_synth_person
+from dataprep.inputs.hdri import discover_hdris, hdri_id, load_environment
+from dataprep.render.scene import bounding_sphere, build_scene
+from dataprep.render.observe import observe
+from dataprep.render.shade import shade
+from dataprep.jobs.worker import _camera, _prepare, render_shard
 
 ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ROOT.parent / "shared" / "assets"
@@ -121,7 +121,7 @@ def main() -> None:
     parser.add_argument("--jobs", type=Path, nargs="+",
                         default=[ROOT / "render_jobs" / "default.toml", ROOT / "render_jobs" / "paper_512.toml"])
     parser.add_argument("--scans", nargs="+", default=["CesiumMan", "synthetic"],
-                        help="'synthetic' (dataprep.synth, seed 0) or a folder name under ../shared/assets/scans")
+                        help="'synthetic' (dataprep.synth.procedural, seed 0) or a folder name under ../shared/assets/scans")
     parser.add_argument("--hdri", type=Path, default=ASSETS / "hdri")
     parser.add_argument("--views", type=int, default=0, help="views per scan (0: the job's own)")
     parser.add_argument("--json", type=Path)

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/render_throughput.py                       # default.toml, 4 synthetic scans
     .venv/bin/python benchmarks/render_throughput.py --job render_jobs/paper_512.toml --scans 2 --views 4
 
-Renders N procedural scans (dataprep.synth, seeds 0..N-1) one scan per shard so that every worker
+Renders N procedural scans (dataprep.synth.procedural, seeds 0..N-1) one scan per shard so that every worker
 count has work to share, and prints the wall time, examples/s, examples/s per core and the
 seconds per stage summed over workers.
 """
@@ -16,9 +16,9 @@ import os
 import tempfile
 from pathlib import Path
 
-from dataprep.execute import run_job
-from dataprep.jobs import load_job
-from dataprep.synth import write_synth_hdri, write_synth_person
+from dataprep.jobs.execute import run_job
+from dataprep.jobs.spec import load_job
+from dataprep.synth.procedural import write_synth_hdri, write_synth_person
 
 
 def main() -> None:

@@ -21,9 +21,9 @@ from pathlib import Path
 
 import torch
 
-from dataprep.execute import run_job
-from dataprep.jobs import load_job
-from dataprep.synth import write_synth_inputs
+from dataprep.jobs.execute import run_job
+from dataprep.jobs.spec import load_job
+from dataprep.synth.procedural import write_synth_inputs
 from model.config import load_config
 from model.train import train
 

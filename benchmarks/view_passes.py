@@ -14,13 +14,13 @@ import statistics
 import time
 from pathlib import Path
 
-from dataprep.example import Lighting, render_example
-from dataprep.exr import encode_example
-from dataprep.hdri import load_environment
-from dataprep.scene import bounding_sphere, build_scene
-from dataprep.timing import Timings
+from dataprep.render.example import Lighting, render_example
+from dataprep.format.exr import encode_example
+from dataprep.inputs.hdri import load_environment
+from dataprep.render.scene import bounding_sphere, build_scene
+from dataprep.render.timing import Timings
 from dataprep.variant import mitsuba
-from dataprep.views import ViewSettings, camera_for, prepare_scan
+from dataprep.render.views import ViewSettings, camera_for, prepare_scan
 
 ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"
 

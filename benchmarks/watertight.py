@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/watertight.py                 # ~2 min on 2 cores
     .venv/bin/python benchmarks/watertight.py --views 4 --json out/bench/watertight.json
 
-Errors (dataprep.adversarial's meshes, every pixel against closed form): the pixel-centre rays
+Errors (dataprep.synth.adversarial's meshes, every pixel against closed form): the pixel-centre rays
 alone (``observe._trace``, what the maps were before the watertight pass) and
 ``observe.trace_watertight``. Counted per view: masked pixels whose back ray missed, front hits
 that are not the nearest surface (more than 2e-3 r from the analytic near hit), back hits that
@@ -28,18 +28,18 @@ from pathlib import Path
 
 import numpy as np
 
-from dataprep.adversarial import grid_box, uv_sphere
-from dataprep.cameras import look_at, orthographic, perspective
-from dataprep.hdri import discover_hdris, hdri_id, load_environment
-from dataprep.jobs import load_job
-from dataprep.observe import DEPTH, _retrace, _trace, maps_from, suspicious_pixels, trace_watertight
-from dataprep.plan import make_plan
-from dataprep.scan import Scan
-from dataprep.scans import discover_scans
-from dataprep.scene import bounding_sphere, build_scene
-from dataprep.shade import shade
-from dataprep.synth import write_synth_person
-from dataprep.worker import _camera, _prepare
+from dataprep.synth.adversarial import grid_box, uv_sphere
+from dataprep.render.cameras import look_at, orthographic, perspective
+from dataprep.inputs.hdri import discover_hdris, hdri_id, load_environment
+from dataprep.jobs.spec import load_job
+from dataprep.render.observe import DEPTH, _retrace, _trace, maps_from, suspicious_pixels, trace_watertight
+from dataprep.jobs.plan import make_plan
+from dataprep.inputs.scan import Scan
+from dataprep.inputs.scans import discover_scans
+from dataprep.render.scene import bounding_sphere, build_scene
+from dataprep.render.shade import shade
+from dataprep.synth.procedural import write_synth_person
+from dataprep.jobs.worker import _camera, _prepare
 
 ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ROOT.parent / "shared" / "assets"

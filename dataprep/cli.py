@@ -17,15 +17,15 @@ import sys
 import time
 from pathlib import Path
 
-from .scan import ScanError
-from .shade import SAMPLERS
-from .execute import Interrupted, OutputStopped, RenderError
-from .exr import ExrError
-from .shards import ShardError
-from .jobs import JobError
-from .variant import VariantError
-from .denoise import DENOISERS, QUALITIES, DenoiseSettings, check_available, check_request, check_resolution
-from .views import ViewSettings, render_scan_file
+from dataprep.inputs.scan import ScanError
+from dataprep.render.shade import SAMPLERS
+from dataprep.jobs.execute import Interrupted, OutputStopped, RenderError
+from dataprep.format.exr import ExrError
+from dataprep.format.shards import ShardError
+from dataprep.jobs.spec import JobError
+from dataprep.variant import VariantError
+from dataprep.render.denoise import DENOISERS, QUALITIES, DenoiseSettings, check_available, check_request, check_resolution
+from dataprep.render.views import ViewSettings, render_scan_file
 
 
 def _positive_int(text: str) -> int:
@@ -97,8 +97,8 @@ SHOWN = 20  # skipped inputs listed one by one; the rest are counted (all are in
 
 
 def _render(args) -> int:
-    from .execute import run_job
-    from .jobs import JobSpec, load_job
+    from dataprep.jobs.execute import run_job
+    from dataprep.jobs.spec import JobSpec, load_job
 
     if (args.task_index is None) != (args.num_tasks is None):
         raise RenderError("--task-index and --num-tasks go together")
@@ -147,11 +147,11 @@ DEMO_JOB = Path(__file__).resolve().parents[1] / "render_jobs" / "train_tiny.tom
 
 def _demo(args) -> int:
     """The main job end to end on the procedural person: what the README's first command runs."""
-    from .execute import run_job
-    from .jobs import load_job
-    from .shard_preview import write_dataset_preview
-    from .synth import write_synth_inputs
-    from .verify import verify_dataset
+    from dataprep.jobs.execute import run_job
+    from dataprep.jobs.spec import load_job
+    from dataprep.checks.shard_preview import write_dataset_preview
+    from dataprep.synth.procedural import write_synth_inputs
+    from dataprep.checks.verify import verify_dataset
 
     start = time.perf_counter()
     scans, hdris = write_synth_inputs(args.out / "inputs")
@@ -185,7 +185,7 @@ def _demo(args) -> int:
 
 
 def _dataset_report(args) -> int:
-    from .report import write_report
+    from dataprep.checks.report import write_report
     stats = write_report(args.out_dir, args.out, max_decoded=args.max_decoded, thumbnails=args.thumbnails)
     print(f"wrote {args.out} ({stats.examples} examples, {len(stats.decoded)} decoded, "
           f"{len(stats.problems)} unreadable)")
@@ -257,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.command == "synth":
-            from .synth import write_synth_inputs
+            from dataprep.synth.procedural import write_synth_inputs
             scans, hdris = write_synth_inputs(args.out, seed=args.seed, ambiguous=args.ambiguous)
             print(f"wrote {scans} and {hdris}")
         elif args.command == "view":
@@ -268,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "render":
             return _render(args)
         elif args.command == "verify":
-            from .verify import verify_dataset
+            from dataprep.checks.verify import verify_dataset
             report = verify_dataset(args.out)
             if not args.quiet:
                 for line in report.problems:
@@ -279,13 +279,13 @@ def main(argv: list[str] | None = None) -> int:
                   f"{len(report.problems)} problems, {len(report.warnings)} warnings")
             return 0 if report.ok else 1
         elif args.command == "preview":
-            from .shard_preview import write_dataset_preview
+            from dataprep.checks.shard_preview import write_dataset_preview
             keys = write_dataset_preview(args.source, args.out, args.max_examples)
             print(f"wrote {args.out} ({len(keys)} examples: {', '.join(keys)})")
         elif args.command == "report":
             return _dataset_report(args)
         elif args.command == "merge-manifests":
-            from .manifest import merge_slice_manifests
+            from dataprep.format.manifest import merge_slice_manifests
             print(f"wrote {merge_slice_manifests(args.out)}")
     except Interrupted as error:
         print(f"dataprep: {error}", file=sys.stderr)

@@ -4,7 +4,7 @@
     .venv/bin/python -m experiments.ambiguity --preset full --out out/ambiguity      # docs/ambiguity.md
 
 Data: four synthetic people that are identical from the front and whose backs come in two
-colours and two shapes (dataprep.synth.write_ambiguous_scans), rendered by `dataprep render`
+colours and two shapes (dataprep.synth.procedural.write_ambiguous_scans), rendered by `dataprep render`
 from the front only (render_jobs/ambiguity_train.toml), plus one fixed front view of each
 (render_jobs/ambiguity_test.toml) whose back maps are the four modes. Two models from the same
 code and budget: the tiny DiffHuman, and its deterministic ablation (diffusion.deterministic:
@@ -32,10 +32,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dataprep.execute import run_job
-from dataprep.jobs import load_job
-from dataprep.shards import read_shard
-from dataprep.synth import write_ambiguous_scans, write_synth_hdri
+from dataprep.jobs.execute import run_job
+from dataprep.jobs.spec import load_job
+from dataprep.format.shards import read_shard
+from dataprep.synth.procedural import write_ambiguous_scans, write_synth_hdri
 from model import config as model_config
 from model import losses, machine
 from model.data import expand_shards

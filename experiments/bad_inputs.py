@@ -25,7 +25,7 @@ import numpy as np
 import OpenEXR
 import trimesh
 
-from dataprep.synth import write_synth_hdri
+from dataprep.synth.procedural import write_synth_hdri
 
 
 def _ball() -> trimesh.Trimesh:

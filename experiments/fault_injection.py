@@ -5,7 +5,7 @@ mid-job, a changed scan, a second render on the same folder, a full disk, resume
     .venv/bin/python -m experiments.fault_injection --size test --out /tmp/faults   # ~5-9 min (tests/test_fault_injection.py)
     .venv/bin/python -m experiments.fault_injection --tables out/faults/results.json  # the tables of docs/reliability.md
 
-Main job. Inputs: N synthetic people (dataprep.synth, seed = index) and M procedural skies, with
+Main job. Inputs: N synthetic people (dataprep.synth.procedural, seed = index) and M procedural skies, with
 some of each replaced, at seeded random positions, by bad inputs of every kind the loaders refuse
 or skip (experiments.bad_inputs: issue 15's malformed files, and issue 23's files outside the scan
 folder and a GLB whose accessor declares 1e9 vertices; at least one of each kind, else about 5%),
@@ -54,8 +54,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dataprep.synth import write_synth_hdri, write_synth_person
-from dataprep.verify import verify_dataset
+from dataprep.synth.procedural import write_synth_hdri, write_synth_person
+from dataprep.checks.verify import verify_dataset
 from experiments.bad_inputs import (DEEP_HDRI_TREE, DEEP_SCAN_TREE, HDRI_FAULTS, HOSTILE_SCAN_FAULTS, LONG_NAMES,
                                     ROOT_FAULTS, SCAN_FAULTS, remove_deep_tree, write_bad_hdri, write_bad_scan,
                                     write_deep_tree, write_hostile_scan, write_huge_hdri, write_huge_texture_scan,
@@ -269,7 +269,7 @@ def _stop_after(job: _Job, out: Path, shards: int, delay: float, signum: int) ->
 
 
 def _shard_digests(out: Path) -> dict[str, str]:
-    from dataprep.shards import file_sha256
+    from dataprep.format.shards import file_sha256
     return {p.name: file_sha256(p) for p in sorted(out.glob("shard-*.tar"))}
 
 
@@ -351,7 +351,7 @@ def _second_render(first: _Job, scans: Path, hdri: Path, out: Path) -> dict:
     deadline = time.perf_counter() + TIMEOUT
     while _finished(out) < 1 and first.poll() is None and time.perf_counter() < deadline:
         time.sleep(0.05)
-    lock = out / ".dataprep.lock"
+    lock = out / ".dataprep.jobs.lock"
     before, lock_before = _snapshot(out), lock.read_bytes() if lock.is_file() else None
     second = _render(scans, hdri, out)
     code, _, stderr = second.result()

@@ -1,6 +1,6 @@
 """Where a sampled back lies between the ambiguity experiment's four modes (pure numpy).
 
-The four ambiguous people (dataprep.synth.write_ambiguous_scans) form a 2 x 2 design: back
+The four ambiguous people (dataprep.synth.procedural.write_ambiguous_scans) form a 2 x 2 design: back
 colour (blue, red) x back shape (plain, backpack). Each factor gets a coordinate lambda that is
 0 at one mode, 1 at the other and 0.5 at their mean: the least-squares position of the sample
 along the line between the two modes' observations, over the pixels where they differ,

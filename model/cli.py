@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dataprep.exr import ExrError, read_example
-from dataprep.schema import LAYERS_BY_NAME, OBSERVATION_CHANNELS, OBSERVATION_LAYERS, observation_set
+from dataprep.format.exr import ExrError, read_example
+from dataprep.format.schema import LAYERS_BY_NAME, OBSERVATION_CHANNELS, OBSERVATION_LAYERS, observation_set
 from model.config import DEFAULT_MESH_RESOLUTION
 
 

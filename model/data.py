@@ -1,6 +1,6 @@
 """Streaming reader of dataprep shards for training: decoded, normalised, point-subsampled tensors.
 
-Reads the tar shards of docs/shards.md through :mod:`dataprep.shards` (numpy + OpenEXR only, never
+Reads the tar shards of docs/shards.md through :mod:`dataprep.format.shards` (numpy + OpenEXR only, never
 mitsuba) and turns each example into the model's tensors with :mod:`model.normalise` (the one
 normalisation; nothing here re-implements it). One example becomes a dict:
 
@@ -53,7 +53,7 @@ when an iterator starts, so ``persistent_workers`` must stay off).
 Errors. An example whose size is not ``resolution`` raises :class:`ResolutionError` naming the
 shard, key and both sizes (never resized, never skipped). A corrupt example or shard raises
 :class:`CorruptExampleError` naming the shard and the key, with the reason: anything the bounded
-readers of :mod:`dataprep.shards` refuse (member and npz sizes, JSON depth, EXR data windows), a
+readers of :mod:`dataprep.format.shards` refuse (member and npz sizes, JSON depth, EXR data windows), a
 camera that ``shards.camera_problems`` refuses (NaN or inf in ``K`` or ``cam_to_world``, a
 non-rigid ``cam_to_world``, non-positive focal lengths), NaN or inf in a layer the loader reads
 (rgb, mask, the observation layers) or in the points it keeps (docs/format.md allows neither,
@@ -78,8 +78,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, default_collate, get_worker_info
 
-from dataprep.schema import OBSERVATION_LAYERS
-from dataprep.shards import ShardError, camera_problems, decode_members, iter_members
+from dataprep.format.schema import OBSERVATION_LAYERS
+from dataprep.format.shards import ShardError, camera_problems, decode_members, iter_members
 
 from . import normalise
 
@@ -181,7 +181,7 @@ def _subsample(rng: np.random.Generator, arrays: dict[str, np.ndarray], names, c
 
 def example_tensors(example, *, resolution: int, depth_scale_m: float, surface_points: int, near_points: int, seed: int = 0,
                     epoch: int = 0, visit: int = 0, shard="<shard>") -> dict:
-    """One decoded :class:`dataprep.shards.Example` -> the model's tensors (module docstring).
+    """One decoded :class:`dataprep.format.shards.Example` -> the model's tensors (module docstring).
 
     The example's layers may be as ``decode_members`` gives them ((H, W, C) float32) or planar
     ((C, H, W), stored precision; what the dataset decodes, to skip two full copies per example).

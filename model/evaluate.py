@@ -25,8 +25,8 @@ from pathlib import Path
 import igl
 import numpy as np
 
-from dataprep.manifest import MANIFEST
-from dataprep.shards import read_shard
+from dataprep.format.manifest import MANIFEST
+from dataprep.format.shards import read_shard
 
 from . import metrics
 from .data import expand_shards
@@ -65,7 +65,7 @@ def _image_metrics(x0_pred, cond, shaded) -> dict:
 
 
 def uniform_kind(shard: Path) -> int | None:
-    """The near_kind value of the points drawn uniformly in the scan's padded box (dataprep.points:
+    """The near_kind value of the points drawn uniformly in the scan's padded box (dataprep.render.points:
     len(sigmas_m)), from the manifest of the dataset the shard belongs to; None when there is no
     manifest or the job drew no uniform points."""
     try:

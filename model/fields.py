@@ -46,7 +46,7 @@ class PositionalEncoding(nn.Module):
 def project(points_cam: torch.Tensor, K: torch.Tensor, orthographic: bool = False) -> torch.Tensor:
     """Camera-frame points (B, N, 3) -> OpenCV pixel coordinates uv (B, N, 2), pixel centres at integers.
 
-    Perspective: u = fx x / z + cx, v = fy y / z + cy. Orthographic (dataprep.cameras.orthographic):
+    Perspective: u = fx x / z + cx, v = fy y / z + cy. Orthographic (dataprep.render.cameras.orthographic):
     u = fx x + cx, v = fy y + cy. z is clamped to 1e-6 so points behind the camera land far outside the image
     (zero features) instead of producing inf.
     """

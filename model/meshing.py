@@ -35,7 +35,7 @@ mesh is open there (``MeshResult.open_at_boundary``).
 Colours. ``vertex_colors_fn`` gives linear albedo in [0, 1] at the vertices, kept in
 ``mesh.vertex_attributes["albedo_linear"]`` (float32) and stored sRGB-encoded 8-bit as the
 trimesh vertex colours, which PLY and OBJ readers display as-is. glTF defines COLOR_0 as linear,
-so ``export_mesh`` writes the linear values to .glb / .gltf (dataprep.scans reads GLB colours as
+so ``export_mesh`` writes the linear values to .glb / .gltf (dataprep.inputs.scans reads GLB colours as
 linear and PLY/OBJ colours as sRGB, so both round-trip to the same albedo).
 """
 from __future__ import annotations
@@ -52,7 +52,7 @@ import trimesh
 from scipy import ndimage
 from skimage import measure
 
-from dataprep.colour import linear_to_srgb
+from dataprep.format.colour import linear_to_srgb
 from model.normalise import SCENE_HALF_EXTENT_M
 
 SdfFn = Callable[[torch.Tensor], torch.Tensor]

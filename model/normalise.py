@@ -1,6 +1,6 @@
 """The one documented, invertible map between stored examples and the model's [-1, 1] tensors.
 
-docs/model.md quotes this. Per channel of the observation set x0 (dataprep.schema order
+docs/model.md quotes this. Per channel of the observation set x0 (dataprep.format.schema order
 A^F, A^B, N^F, N^B, D^F, D^B):
 
 - albedo a in [0, 1]          -> 2 a - 1
@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dataprep.schema import OBSERVATION_LAYERS
+from dataprep.format.schema import OBSERVATION_LAYERS
 
 SCENE_HALF_EXTENT_M = 1.0     # metres either side of the scan centre: the field's unit, the tracing and mesh volume
 BACKGROUND = 0.0              # x0 value outside the mask, in normalised units

@@ -17,9 +17,9 @@ import numpy as np
 import torch
 from PIL import Image
 
-from dataprep.exr import write_example
-from dataprep.preview import write_contact_sheet
-from dataprep.shards import read_shard
+from dataprep.format.exr import write_example
+from dataprep.format.preview import write_contact_sheet
+from dataprep.format.shards import read_shard
 
 from .config import DEFAULT_MESH_RESOLUTION, Config
 from .data import expand_shards
@@ -63,8 +63,8 @@ def load_model(checkpoint: Path, device="cpu", use_ema: bool = True) -> tuple[Di
 
 
 def conditioning_from_example(example, cfg: Config, where: str = "") -> Conditioning:
-    """A decoded shard example (dataprep.shards.Example) with its true camera and x0."""
-    from dataprep.schema import observation_set
+    """A decoded shard example (dataprep.format.shards.Example) with its true camera and x0."""
+    from dataprep.format.schema import observation_set
     layers, camera = example.layers, example.meta["camera"]
     resolution = cfg.network.resolution
     if layers["mask"].shape[0] != resolution:

@@ -8,16 +8,16 @@ import numpy as np
 import pytest
 import trimesh
 
-from dataprep.scan import Scan
+from dataprep.inputs.scan import Scan
 
 ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"
 
 
 def synth_person_shards(root: Path, job: dict) -> Path:
-    """Render the synthetic person (dataprep.synth) with a job spec dict into root/shards."""
-    from dataprep.execute import run_job
-    from dataprep.jobs import parse_job
-    from dataprep.synth import write_synth_inputs
+    """Render the synthetic person (dataprep.synth.procedural) with a job spec dict into root/shards."""
+    from dataprep.jobs.execute import run_job
+    from dataprep.jobs.spec import parse_job
+    from dataprep.synth.procedural import write_synth_inputs
 
     scans, hdris = write_synth_inputs(root / "inputs")
     assert run_job(parse_job(job), scans, hdris, root / "shards", workers=0, progress=False).ok

@@ -6,15 +6,15 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from dataprep.cameras import look_at, orbit_pose, perspective
-from dataprep.observe import observe
-from dataprep.scans import load_scan_path
-from dataprep.scene import bounding_sphere, build_scene
-from dataprep.views import prepare_scan
+from dataprep.render.cameras import look_at, orbit_pose, perspective
+from dataprep.render.observe import observe
+from dataprep.inputs.scans import load_scan_path
+from dataprep.render.scene import bounding_sphere, build_scene
+from dataprep.render.views import prepare_scan
 
 
 def srgb_decode(byte):
-    """IEC 61966-2-1, written out here independently of dataprep.colour."""
+    """IEC 61966-2-1, written out here independently of dataprep.format.colour."""
     c = np.asarray(byte, np.float64) / 255.0
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
@@ -27,7 +27,7 @@ def _front_camera(scan, size=96, yaw=0.0, pitch=0.0):
 
 
 def test_two_coloured_synthetic_person_front_red_back_blue(tmp_path):
-    from dataprep import synth
+    from dataprep.synth import procedural as synth
 
     obj = synth.write_synth_person(tmp_path / "person")
     scan = prepare_scan(obj.parent)

@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from dataprep.exr import read_example
-from dataprep.schema import OBSERVATION_CHANNELS, observation_set
-from dataprep.views import ViewSettings, render_scan_file
+from dataprep.format.exr import read_example
+from dataprep.format.schema import OBSERVATION_CHANNELS, observation_set
+from dataprep.render.views import ViewSettings, render_scan_file
 
 SCANS = {"spot": "spot/spot_triangulated.obj", "CesiumMan": "CesiumMan/CesiumMan.glb"}
 HDRIS = ("studio_small_03_1k.hdr", "potsdamer_platz_1k.hdr")

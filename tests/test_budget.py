@@ -13,13 +13,13 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from dataprep import budget
-from dataprep.budget import (Estimate, check_hdri, check_scan, default_worker_memory, format_bytes,
+from dataprep.inputs import budget
+from dataprep.inputs.budget import (Estimate, check_hdri, check_scan, default_worker_memory, format_bytes,
                              hdri_estimate, machine_memory, scan_estimate)
-from dataprep.jobs import ImageSpec, JobSpec
-from dataprep.points import PointSettings
-from dataprep.scan import ScanError
-from dataprep.scans import discover_scans, source_for_path
+from dataprep.jobs.spec import ImageSpec, JobSpec
+from dataprep.render.points import PointSettings
+from dataprep.inputs.scan import ScanError
+from dataprep.inputs.scans import discover_scans, source_for_path
 
 QUAD = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nf 1/1 2/2 3/3\nf 1/1 3/3 4/4\n"
 GiB = 1 << 30

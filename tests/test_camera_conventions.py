@@ -11,9 +11,9 @@ import pytest
 import trimesh
 
 from conftest import coloured_scan, sphere
-from dataprep.cameras import orbit_pose, perspective
-from dataprep.observe import observe
-from dataprep.scene import build_scene
+from dataprep.render.cameras import orbit_pose, perspective
+from dataprep.render.observe import observe
+from dataprep.render.scene import build_scene
 
 D = 3.0
 

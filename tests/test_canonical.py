@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from dataprep.canonical import canonicalise
-from dataprep.scan import Scan, ScanError
+from dataprep.inputs.canonical import canonicalise
+from dataprep.inputs.scan import Scan, ScanError
 
 ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"
 
@@ -98,7 +98,7 @@ def test_up_and_facing_must_be_perpendicular():
 
 @pytest.mark.skipif(not ASSETS.is_dir(), reason="shared assets absent")
 def test_cesium_man_canonical_height():
-    from dataprep.scans import load_scan_path
+    from dataprep.inputs.scans import load_scan_path
     out = canonicalise(load_scan_path(ASSETS / "scans" / "CesiumMan" / "CesiumMan.glb"))
     extent = out.vertices.max(axis=0) - out.vertices.min(axis=0)
     assert extent[1] == pytest.approx(1.5, rel=0.03)
@@ -124,7 +124,7 @@ def test_height_m_sizes_a_unitless_scan(tmp_path):
 
 
 def test_height_m_through_the_sidecar(tmp_path):
-    from dataprep.scans import load_scan, source_for_path
+    from dataprep.inputs.scans import load_scan, source_for_path
 
     folder = tmp_path / "head"
     folder.mkdir()

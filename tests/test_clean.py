@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from dataprep.clean import clean_scan
-from dataprep.scan import Scan, ScanError
+from dataprep.inputs.clean import clean_scan
+from dataprep.inputs.scan import Scan, ScanError
 
 ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"
 
@@ -147,7 +147,7 @@ def test_decimation_keeps_exact_linear_vertex_colours():
 
 @pytest.mark.skipif(not ASSETS.is_dir(), reason="shared assets absent")
 def test_decimate_real_spot():
-    from dataprep.scans import load_scan_path
+    from dataprep.inputs.scans import load_scan_path
     scan = load_scan_path(ASSETS / "scans" / "spot")
     out = clean_scan(scan, max_faces=2000)
     assert len(out.faces) <= 2000

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from dataprep import cli as dataprep_cli
-from dataprep.exr import read_example
-from dataprep.synth import HEIGHT_M
+from dataprep.format.exr import read_example
+from dataprep.synth.procedural import HEIGHT_M
 from model import cli as model_cli
 
 RESOLUTION, SPP, BASE_SEED, FOV_DEG = 32, 4, 5, 30.0
@@ -261,7 +261,7 @@ def test_render_writes_shard_records_job_and_manifest_and_exits_0(rendered):
     assert summary["examples"] == 2 and summary["rendered_shards"] == 1 and summary["skipped_shards"] == 0
     assert summary["failures"] == 0 and summary["broken_shards"] == []
     assert set(summary["seconds_per_stage"]) == {"load", "rgb", "geometry", "points", "write"}
-    assert sorted(p.name for p in out.iterdir()) == [".dataprep.lock", "hdri_checks.json", "job.json", "manifest.json",
+    assert sorted(p.name for p in out.iterdir()) == [".dataprep.jobs.lock", "hdri_checks.json", "job.json", "manifest.json",
                                                      "records", "shard-000000.tar"]
     assert [p.name for p in (out / "records").iterdir()] == ["shard-000000.json"]
     manifest = json.loads((out / "manifest.json").read_text())
@@ -297,7 +297,7 @@ def test_verify_exits_1_naming_a_deleted_shard(dataset, tmp_path, capsys):
 
 def test_preview_writes_the_contact_sheet_png(dataset, tmp_path, capsys):
     from PIL import Image
-    from dataprep.shard_preview import sheet_size
+    from dataprep.checks.shard_preview import sheet_size
 
     png = tmp_path / "sheets" / "preview.png"
     assert dataprep_cli.main(["preview", str(dataset), "--out", str(png), "--max-examples", "1"]) == 0

@@ -18,12 +18,12 @@ import pytest
 import trimesh
 
 from conftest import coloured_scan
-from dataprep.cameras import orbit_pose, orthographic, perspective
-from dataprep.clean import clean_scan
-from dataprep.observe import observe
-from dataprep.points import PointSettings, sample_points
-from dataprep.scan import Scan
-from dataprep.scene import build_scene
+from dataprep.render.cameras import orbit_pose, orthographic, perspective
+from dataprep.inputs.clean import clean_scan
+from dataprep.render.observe import observe
+from dataprep.render.points import PointSettings, sample_points
+from dataprep.inputs.scan import Scan
+from dataprep.render.scene import build_scene
 
 # A box off the origin and turned by an arbitrary rotation, so that no face axis is a world axis.
 CENTRE = np.array([0.05, -0.08, 0.03])
@@ -240,7 +240,7 @@ def test_a_cylinder_keeps_flat_caps_and_smooth_sides():
 
 # ---------------------------------------------------------------------------------- the rule itself
 def test_corner_normals_do_not_depend_on_how_vertices_are_shared():
-    from dataprep.normals import shading_normals
+    from dataprep.inputs.normals import shading_normals
 
     corner = {}
     for name, scan in (("shared", shared_box()), ("split", split_box()), ("cleaned", clean_scan(split_box()))):
@@ -253,7 +253,7 @@ def test_corner_normals_do_not_depend_on_how_vertices_are_shared():
 
 
 def test_a_smooth_mesh_is_not_split_and_its_normals_are_radial():
-    from dataprep.normals import shading_normals
+    from dataprep.inputs.normals import shading_normals
 
     mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.5)
     result = shading_normals(mesh.vertices, mesh.faces)
@@ -263,7 +263,7 @@ def test_a_smooth_mesh_is_not_split_and_its_normals_are_radial():
 
 
 def test_shallow_creases_stay_smooth_and_two_sided_sheets_keep_both_sides():
-    from dataprep.normals import shading_normals
+    from dataprep.inputs.normals import shading_normals
 
     # A roof of two quads meeting at 40 degrees along x = 0 (under the 60-degree crease angle).
     # Mirror-symmetric triangulation, so the ridge's area-weighted normal is exactly +y.
@@ -282,7 +282,7 @@ def test_shallow_creases_stay_smooth_and_two_sided_sheets_keep_both_sides():
 
 
 def test_zero_area_faces_add_no_vertices_and_no_nans():
-    from dataprep.normals import shading_normals
+    from dataprep.inputs.normals import shading_normals
 
     vertices, faces, _ = _box_arrays(shared=True)
     faces = np.concatenate([faces, [[0, 0, 1], [2, 3, 3]]])  # repeated corners: zero area
@@ -294,8 +294,8 @@ def test_the_smooth_position_shortcut_changes_no_bit(assets, monkeypatch):
     """Positions whose faces all lie near their mean skip the pairwise crease test; forcing the
     pairwise test everywhere must give the same bits (CesiumMan has real creases; with its faces
     also wound the other way every position is creased)."""
-    import dataprep.normals as normals
-    from dataprep.scans import load_scan_path
+    import dataprep.inputs.normals as normals
+    from dataprep.inputs.scans import load_scan_path
 
     scan = load_scan_path(assets / "scans" / "CesiumMan" / "CesiumMan.glb")
     for faces in (scan.faces, np.concatenate([scan.faces, scan.faces[:, ::-1]])):

@@ -11,11 +11,11 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from dataprep.execute import run_job
-from dataprep.jobs import parse_job
-from dataprep.schema import observation_set
-from dataprep.shards import iter_members, read_shard, write_shard
-from dataprep.synth import write_synth_hdri, write_synth_person
+from dataprep.jobs.execute import run_job
+from dataprep.jobs.spec import parse_job
+from dataprep.format.schema import observation_set
+from dataprep.format.shards import iter_members, read_shard, write_shard
+from dataprep.synth.procedural import write_synth_hdri, write_synth_person
 from model import normalise
 from model.config import Config
 from model.data import (CorruptExampleError, ResolutionError, ShardDataset, brace_expand, expand_shards,
@@ -322,7 +322,7 @@ def test_a_pose_rounded_to_float32_is_still_rigid(dataset, tmp_path):
 
 def _exr_edit(edit):
     def change(data: bytes) -> bytes:
-        from dataprep.exr import decode_example, encode_example
+        from dataprep.format.exr import decode_example, encode_example
         layers = decode_example(data)
         edit(layers)
         return encode_example(layers)
@@ -350,7 +350,7 @@ def test_nan_or_inf_in_a_layer_is_refused(dataset, tmp_path):
 
 
 def test_nan_points_are_refused(dataset, tmp_path):
-    from dataprep.shards import decode_npz, encode_npz
+    from dataprep.format.shards import decode_npz, encode_npz
 
     def change(data: bytes) -> bytes:
         arrays = decode_npz(data)

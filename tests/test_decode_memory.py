@@ -13,24 +13,24 @@ import numpy as np
 import OpenEXR
 from PIL import Image
 
-from dataprep.colour import decode_srgb, srgb_table, srgb_to_linear
+from dataprep.format.colour import decode_srgb, srgb_table, srgb_to_linear
 
 ROOT = Path(__file__).resolve().parents[1]
 
 MEASURE = """
 import json, resource, sys
 from pathlib import Path
-import dataprep.scans, dataprep.hdri, numpy
+import dataprep.inputs.scans, dataprep.inputs.hdri, numpy
 before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 kind, path = sys.argv[1], Path(sys.argv[2])
 if kind == "texture":
-    result, _ = dataprep.scans.read_texture(path)
+    result, _ = dataprep.inputs.scans.read_texture(path)
     decoded = result.nbytes
 elif kind == "hdri":
-    result = dataprep.hdri.load_environment(path)
+    result = dataprep.inputs.hdri.load_environment(path)
     decoded = result.radiance.nbytes
 else:
-    dataprep.hdri.check_environment(path)
+    dataprep.inputs.hdri.check_environment(path)
     decoded = 12 * 4096 * 2048
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 print(json.dumps({"above_imports": peak - before, "decoded": decoded}))

@@ -1,4 +1,4 @@
-"""Denoising the shaded RGB (dataprep.denoise): closer to a converged render, alpha untouched,
+"""Denoising the shaded RGB (dataprep.render.denoise): closer to a converged render, alpha untouched,
 deterministic, recorded in the metadata, and refused where the job makes no sense."""
 import importlib.util
 import json
@@ -7,17 +7,17 @@ import numpy as np
 import pytest
 
 from conftest import coloured_scan, sphere
-from dataprep.denoise import (CROP_GRID, CROP_MARGIN, DenoiseSettings, covered_box, covered_colour, denoise_example,
+from dataprep.render.denoise import (CROP_GRID, CROP_MARGIN, DenoiseSettings, covered_box, covered_colour, denoise_example,
                               denoise_rgba, guides_from_maps, oidn_filter)
-from dataprep.exr import read_example
-from dataprep.hdri import load_environment
-from dataprep.jobs import JobError, JobSpec, parse_job
-from dataprep.observe import observe
-from dataprep.scene import bounding_sphere, build_scene
-from dataprep.shade import shade
-from dataprep.synth import write_synth_hdri, write_synth_person
-from dataprep.verify import check_layers
-from dataprep.views import ViewSettings, camera_for, prepare_scan, render_views
+from dataprep.format.exr import read_example
+from dataprep.inputs.hdri import load_environment
+from dataprep.jobs.spec import JobError, JobSpec, parse_job
+from dataprep.render.observe import observe
+from dataprep.render.scene import bounding_sphere, build_scene
+from dataprep.render.shade import shade
+from dataprep.synth.procedural import write_synth_hdri, write_synth_person
+from dataprep.checks.verify import check_layers
+from dataprep.render.views import ViewSettings, camera_for, prepare_scan, render_views
 
 RESOLUTION = 96
 # pyoidn has wheels for x86-64 only (pyproject.toml): elsewhere the tests that run OIDN skip, and
@@ -206,7 +206,7 @@ def test_job_keys_are_checked_and_old_jobs_keep_their_fingerprint():
         with pytest.raises(JobError, match=reason) as error:
             parse_job({"render": render}, "job.toml")
         assert "job.toml" in str(error.value) and "[render]" in str(error.value)
-    # OIDN on tiny images is not to be trusted (dataprep.denoise.MIN_RESOLUTION): a 1 px frame came back at 6% of its value.
+    # OIDN on tiny images is not to be trusted (dataprep.render.denoise.MIN_RESOLUTION): a 1 px frame came back at 6% of its value.
     with pytest.raises(JobError, match="at least 32 px") as error:
         parse_job({"image": {"resolution": 16}, "render": {"denoise": "oidn"}}, "job.toml")
     assert "[image] resolution" in str(error.value)
@@ -237,11 +237,11 @@ def test_a_machine_without_pyoidn_refuses_the_denoiser_before_rendering(monkeypa
     # once per example. The job file itself still parses there (it is the same job everywhere).
     import importlib.util
 
-    import dataprep.denoise
+    import dataprep.render.denoise
     from dataprep.cli import main
 
     real = importlib.util.find_spec
-    monkeypatch.setattr(dataprep.denoise.importlib.util, "find_spec",
+    monkeypatch.setattr(dataprep.render.denoise.importlib.util, "find_spec",
                         lambda name, *a: None if name == "pyoidn" else real(name, *a))
     job = tmp_path / "arm.toml"
     job.write_text('[render]\nspp = 16\ndenoise = "oidn"\n')
@@ -272,8 +272,8 @@ def test_view_flags_that_contradict_each_other_are_refused_with_the_flag(tmp_pat
 
 @needs_oidn
 def test_verify_checks_the_raw_rgb_and_that_the_layers_match_the_job(tmp_path):
-    from dataprep.execute import run_job
-    from dataprep.verify import verify_dataset
+    from dataprep.jobs.execute import run_job
+    from dataprep.checks.verify import verify_dataset
 
     write_synth_person(tmp_path / "scans" / "person", seed=0)
     job = parse_job({"image": {"resolution": 32}, "camera": {"views_per_scan": 1},
@@ -290,7 +290,7 @@ def test_verify_checks_the_raw_rgb_and_that_the_layers_match_the_job(tmp_path):
     assert any("render.denoise is set, but the job's denoise is none" in p for p in problems), problems
     # The raw layer gets the same value checks as rgb.
     layers = {"rgb": np.zeros((4, 4, 4), np.float32), "mask": np.zeros((4, 4, 1), np.float32)}
-    from dataprep.schema import OBSERVATION_LAYERS
+    from dataprep.format.schema import OBSERVATION_LAYERS
     for layer in OBSERVATION_LAYERS:
         layers[layer.name] = np.zeros((4, 4, len(layer.channels)), np.float32)
     layers["rgb_noisy"] = layers["rgb"].copy()

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from conftest import coloured_scan, sphere
-from dataprep.cameras import orbit_pose, perspective
-from dataprep.hdri import Environment
-from dataprep.scene import build_scene
-from dataprep.shade import shade
+from dataprep.render.cameras import orbit_pose, perspective
+from dataprep.inputs.hdri import Environment
+from dataprep.render.scene import build_scene
+from dataprep.render.shade import shade
 
 W, H = 128, 64                  # equirectangular map
 SIZE = 48                       # image

@@ -17,7 +17,7 @@ from model.evaluate import _mesh_metrics
 R_TRUE, CENTRE = 0.3, np.array([0.05, -0.02, 2.5])    # the ground-truth person: a sphere in the camera frame
 
 
-UNIFORM_KIND = 1    # near_kind of the uniform points: one Gaussian batch (kind 0) before them, as dataprep.points
+UNIFORM_KIND = 1    # near_kind of the uniform points: one Gaussian batch (kind 0) before them, as dataprep.render.points
 
 
 def truth_points(count: int = 20_000, seed: int = 0) -> dict:

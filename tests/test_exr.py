@@ -6,8 +6,8 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from dataprep import schema
-from dataprep.exr import ExrError, decode_example, encode_example, exr_threads, read_example, write_example
+from dataprep.format import schema
+from dataprep.format.exr import ExrError, decode_example, encode_example, exr_threads, read_example, write_example
 
 
 def _layers(h=6, w=5, seed=0):
@@ -85,7 +85,7 @@ def test_missing_channel_of_a_layer_is_an_error(tmp_path):
 
 
 def test_reader_imports_neither_mitsuba_nor_drjit():
-    code = ("import sys, dataprep.exr, dataprep.schema; "
+    code = ("import sys, dataprep.format.exr, dataprep.format.schema; "
             "bad = [m for m in ('mitsuba', 'drjit', 'trimesh') if m in sys.modules]; print(bad); "
             "sys.exit(1 if bad else 0)")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

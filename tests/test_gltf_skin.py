@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from dataprep.canonical import canonicalise
-from dataprep.scan import ScanError
-from dataprep.scans import load_scan_path
+from dataprep.inputs.canonical import canonicalise
+from dataprep.inputs.scan import ScanError
+from dataprep.inputs.scans import load_scan_path
 
 ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"
 S45 = float(np.sqrt(0.5))                           # sin 45 = cos 45: quaternions of quarter turns

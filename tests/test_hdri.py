@@ -3,8 +3,8 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from dataprep.hdri import discover_hdris, load_environment, solid_angle_mean_luminance
-from dataprep.scan import ScanError
+from dataprep.inputs.hdri import discover_hdris, load_environment, solid_angle_mean_luminance
+from dataprep.inputs.scan import ScanError
 
 
 def _write_exr(path, image):

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from dataprep.execute import RenderError, run_job
-from dataprep.jobs import parse_job
-from dataprep.synth import write_synth_hdri, write_synth_person
-from dataprep.verify import verify_dataset
+from dataprep.jobs.execute import RenderError, run_job
+from dataprep.jobs.spec import parse_job
+from dataprep.synth.procedural import write_synth_hdri, write_synth_person
+from dataprep.checks.verify import verify_dataset
 from experiments.bad_inputs import HDRI_FAULTS, ROOT_FAULTS, SCAN_FAULTS, write_bad_hdri, write_bad_scan, write_root_junk
 
 JOB = {"seed": 3, "image": {"resolution": 24}, "render": {"spp": 4},
@@ -165,7 +165,7 @@ def test_scans_known_bad_at_discovery_cross_to_worker_processes(tmp_path):
     # the process pool broke (all 38 shards of the fault-injection job, with 2 workers).
     import pickle
 
-    from dataprep.scan import ScanError
+    from dataprep.inputs.scan import ScanError
     error = pickle.loads(pickle.dumps(ScanError(Path("a/scan.toml"), "key 'unit': 'furlong'")))
     assert (error.path, error.reason, str(error)) == (Path("a/scan.toml"), "key 'unit': 'furlong'",
                                                       "a/scan.toml: key 'unit': 'furlong'")

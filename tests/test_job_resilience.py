@@ -21,10 +21,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from dataprep.execute import run_job
-from dataprep.jobs import JobError, parse_job
-from dataprep.synth import write_synth_hdri, write_synth_person
-from dataprep.verify import verify_dataset
+from dataprep.jobs.execute import run_job
+from dataprep.jobs.spec import JobError, parse_job
+from dataprep.synth.procedural import write_synth_hdri, write_synth_person
+from dataprep.checks.verify import verify_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 CI_TINY = ROOT / "render_jobs" / "ci_tiny.toml"
@@ -230,7 +230,7 @@ def test_a_second_render_on_the_same_folder_is_refused_while_the_first_runs(tmp_
 
 
 def test_slices_of_a_batch_array_run_side_by_side_but_not_twice(tmp_path):
-    from dataprep.lock import FolderBusy, hold
+    from dataprep.jobs.lock import FolderBusy, hold
     with hold(tmp_path, 0, 2), hold(tmp_path, 1, 2):
         with pytest.raises(FolderBusy, match="slice 0 of 2"):
             with hold(tmp_path, 0, 2):
@@ -311,7 +311,7 @@ def test_job_values_that_would_exhaust_memory_are_refused_at_load(section, key, 
 
 
 def test_a_job_whose_shard_cannot_fit_a_worker_is_refused_before_rendering(tmp_path):
-    from dataprep.execute import RenderError
+    from dataprep.jobs.execute import RenderError
     scans, hdri = _inputs(tmp_path, 1)
     job = parse_job({"image": {"resolution": 2048}, "camera": {"views_per_scan": 64},
                      "output": {"examples_per_shard": 64}})
@@ -321,7 +321,7 @@ def test_a_job_whose_shard_cannot_fit_a_worker_is_refused_before_rendering(tmp_p
 
 
 def test_the_plan_difference_names_only_what_changed(tmp_path):
-    from dataprep.execute import RenderError
+    from dataprep.jobs.execute import RenderError
     scans, hdri = _inputs(tmp_path, 1)
     job = {"image": {"resolution": 24}, "camera": {"views_per_scan": 1, "fov_deg": [30.0, 31.0]}, "render": {"spp": 1},
            "points": {"surface": 8, "near_per_sigma": 4, "uniform": 4}}
@@ -334,7 +334,7 @@ def test_the_plan_difference_names_only_what_changed(tmp_path):
 
 
 def test_a_shard_the_tar_format_refuses_costs_its_scans_not_the_job(tmp_path, monkeypatch):
-    from dataprep import shards
+    from dataprep.format import shards
     scans, hdri = _inputs(tmp_path, 2)
     real = shards.write_shard
 
@@ -355,9 +355,9 @@ def test_a_shard_the_tar_format_refuses_costs_its_scans_not_the_job(tmp_path, mo
 
 def test_a_shard_keeps_only_as_many_hdris_loaded_as_its_share_of_the_budget(tmp_path):
     # A shard of paper_512 draws ~180 of 500 maps; keeping every one loaded, 4k maps would hold 18 GB.
-    from dataprep.hdri import load_environment
-    from dataprep.scan import ScanError
-    from dataprep.worker import _HdriCache
+    from dataprep.inputs.hdri import load_environment
+    from dataprep.inputs.scan import ScanError
+    from dataprep.jobs.worker import _HdriCache
     paths = {}
     for i in range(4):
         write_synth_hdri(tmp_path / f"sky_{i}.exr", width=64, seed=i)

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from dataprep.jobs import JobError, JobSpec, load_job
+from dataprep.jobs.spec import JobError, JobSpec, load_job
 
 JOBS = Path(__file__).resolve().parents[1] / "render_jobs"
 
@@ -71,6 +71,6 @@ def test_fingerprint_changes_with_any_field():
 
 
 def load_job_text(text):
-    from dataprep.jobs import parse_job
+    from dataprep.jobs.spec import parse_job
     import tomllib
     return parse_job(tomllib.loads(text))

@@ -12,10 +12,10 @@ import json, sys
 import numpy as np
 sys.path.insert(0, sys.argv[1])
 from conftest import coloured_scan, sphere
-from dataprep.cameras import orbit_pose, perspective
-from dataprep.example import Lighting, render_example
-from dataprep.hdri import Environment
-from dataprep.scene import build_scene
+from dataprep.render.cameras import orbit_pose, perspective
+from dataprep.render.example import Lighting, render_example
+from dataprep.inputs.hdri import Environment
+from dataprep.render.scene import build_scene
 from dataprep.variant import mitsuba
 mi = mitsuba()
 import drjit as dr

@@ -12,9 +12,9 @@ import pytest
 import trimesh
 
 from conftest import ASSETS as SHARED_ASSETS
-from dataprep.mesh_files import check_mesh_file
-from dataprep.scan import ScanError
-from dataprep.scans import load_scan_path
+from dataprep.inputs.mesh_files import check_mesh_file
+from dataprep.inputs.scan import ScanError
+from dataprep.inputs.scans import load_scan_path
 
 
 ASSETS = SHARED_ASSETS / "scans"

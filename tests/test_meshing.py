@@ -11,7 +11,7 @@ import pytest
 import torch
 import trimesh
 
-from dataprep.colour import linear_to_srgb
+from dataprep.format.colour import linear_to_srgb
 from model.config import tiny
 from model.fields import ConditionedField, SDFField
 from model.meshing import (MeshResult, export_mesh, extract_field_mesh, extract_mesh, field_albedo, field_sdf,

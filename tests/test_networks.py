@@ -22,7 +22,7 @@ B = 2
 
 
 def camera(size: int, fov_deg: float = 30.0, batch: int = B, dtype=torch.float32) -> torch.Tensor:
-    """dataprep.cameras.perspective's K: principal point at the image centre, pixel centres at integers."""
+    """dataprep.render.cameras.perspective's K: principal point at the image centre, pixel centres at integers."""
     fx = (size / 2) / math.tan(math.radians(fov_deg) / 2)
     K = torch.tensor([[fx, 0.0, (size - 1) / 2], [0.0, fx, (size - 1) / 2], [0.0, 0.0, 1.0]], dtype=dtype)
     return K.expand(batch, 3, 3).clone()

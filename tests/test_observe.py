@@ -4,9 +4,9 @@ import pytest
 import trimesh
 
 from conftest import coloured_scan, flat_box, ray_sphere, sphere
-from dataprep.cameras import Camera, look_at, orbit_pose, orthographic, perspective
-from dataprep.observe import observe
-from dataprep.scene import build_scene
+from dataprep.render.cameras import Camera, look_at, orbit_pose, orthographic, perspective
+from dataprep.render.observe import observe
+from dataprep.render.scene import build_scene
 
 RADIUS = 0.5
 # Icosphere (subdivision 5) vertices lie on the sphere; its flat faces sit inside it by at most

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dataprep.jobs import JobSpec, parse_job
-from dataprep.plan import example_seed, make_plan, plan_example
-from dataprep.scans import ScanSource
+from dataprep.jobs.spec import JobSpec, parse_job
+from dataprep.jobs.plan import example_seed, make_plan, plan_example
+from dataprep.inputs.scans import ScanSource
 
 
 def _sources(ids):
@@ -69,7 +69,7 @@ def documented_seed(job_seed: int, scan_id: str, view_index: int) -> int:
 
 def documented_draws(job: dict, scan_id: str, k: int, hdris: list[str], g: int = 0) -> dict:
     """The seven draws of docs/jobs.md in their documented order, from numpy.random.default_rng(seed),
-    written from the page and not from dataprep.plan; `g` is the example's number in the job's order."""
+    written from the page and not from dataprep.jobs.plan; `g` is the example's number in the job's order."""
     cam, light = job.get("camera", {}), job.get("lighting", {})
     views, span = cam.get("views_per_scan", 8), cam.get("yaw_span_deg", 360.0)
     yaw_j, pitch_j, roll_j = cam.get("yaw_jitter_deg", 10.0), cam.get("pitch_jitter_deg", 10.0), cam.get("roll_jitter_deg", 0.0)

@@ -1,4 +1,4 @@
-"""3D point samples for the deterministic losses (dataprep.points), checked against analytic
+"""3D point samples for the deterministic losses (dataprep.render.points), checked against analytic
 oracles computed here: sphere geometry, |p| < r for inside, hemisphere colours, an independent
 scipy bilinear lookup for textures, and ray parity to show why winding numbers are used."""
 from __future__ import annotations
@@ -10,9 +10,9 @@ import pytest
 import trimesh
 from scipy import ndimage
 
-from dataprep.cameras import orbit_pose, perspective
-from dataprep.points import POINT_ARRAYS, PointSettings, sample_points, texture_lookup
-from dataprep.scan import Scan
+from dataprep.render.cameras import orbit_pose, perspective
+from dataprep.render.points import POINT_ARRAYS, PointSettings, sample_points, texture_lookup
+from dataprep.inputs.scan import Scan
 
 R = 0.5          # sphere radius, metres
 MARGIN = 0.002   # labels are checked only farther than this from the analytic surface
@@ -307,7 +307,7 @@ def test_deterministic_in_the_seed():
 
 
 def test_zero_counts_and_precomputed_normals():
-    from dataprep.normals import shading_normals
+    from dataprep.inputs.normals import shading_normals
 
     scan, camera = _sphere_scan(), _camera()
     out = sample_points(scan, camera, PointSettings(surface=0, near_per_sigma=0, uniform=0), seed=0)

@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from dataprep.execute import run_job
-from dataprep.jobs import load_job
-from dataprep.shards import read_shard
-from dataprep.synth import write_synth_hdri
-from dataprep.verify import verify_dataset
+from dataprep.jobs.execute import run_job
+from dataprep.jobs.spec import load_job
+from dataprep.format.shards import read_shard
+from dataprep.synth.procedural import write_synth_hdri
+from dataprep.checks.verify import verify_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 RES = 64

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from dataprep import points
-from dataprep.adversarial import grid_box
-from dataprep.cameras import orbit_pose, perspective
-from dataprep.points import (WINDING_ACCURACY, WINDING_RECHECK_ACCURACY, WINDING_RECHECK_BAND, PointSampler,
+from dataprep.render import points
+from dataprep.synth.adversarial import grid_box
+from dataprep.render.cameras import orbit_pose, perspective
+from dataprep.render.points import (WINDING_ACCURACY, WINDING_RECHECK_ACCURACY, WINDING_RECHECK_BAND, PointSampler,
                              PointSettings, texture_lookup)
-from dataprep.scan import Scan
-from dataprep.shards import NPZ_STORED, decode_npz, encode_npz
+from dataprep.inputs.scan import Scan
+from dataprep.format.shards import NPZ_STORED, decode_npz, encode_npz
 
 R = 0.5
 SURFACE_BAND_M = 1e-4   # labels may go either way this close to the surface

@@ -11,11 +11,11 @@ import pytest
 from conftest import coloured_scan, sphere
 from PIL import Image
 
-from dataprep.exr import decode_example, encode_example
-from dataprep.preview import (BACKGROUND, ELLIPSIS, MIN_TILE, contact_sheet_size, label_band, label_image, panels,
+from dataprep.format.exr import decode_example, encode_example
+from dataprep.format.preview import (BACKGROUND, ELLIPSIS, MIN_TILE, contact_sheet_size, label_band, label_image, panels,
                               tile_scale, to_uint8, write_contact_sheet)
-from dataprep.shard_preview import COLUMNS, TITLES, sheet_size, write_dataset_preview
-from dataprep.shards import encode_npz, write_shard
+from dataprep.checks.shard_preview import COLUMNS, TITLES, sheet_size, write_dataset_preview
+from dataprep.format.shards import encode_npz, write_shard
 
 
 def synthetic_layers(size: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -35,7 +35,7 @@ def synthetic_layers(size: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 
 def nearest(pixels: np.ndarray, scale: int) -> np.ndarray:
-    """Nearest-neighbour enlargement by index arithmetic (independent of dataprep.preview.enlarge)."""
+    """Nearest-neighbour enlargement by index arithmetic (independent of dataprep.format.preview.enlarge)."""
     rows = np.arange(pixels.shape[0] * scale) // scale
     cols = np.arange(pixels.shape[1] * scale) // scale
     return pixels[rows][:, cols]
@@ -126,7 +126,7 @@ def test_dataset_preview_layout(size, tmp_path):
 
 def test_view_writes_the_documented_sheet(tmp_path):
     """`dataprep view` (and `demo`'s loose views) write one 3 x 3 sheet per view."""
-    from dataprep.views import ViewSettings, render_views
+    from dataprep.render.views import ViewSettings, render_views
 
     scan = coloured_scan(sphere(0.5, subdivisions=3), (0.5, 0.3, 0.2), "ball")
     render_views(scan, None, tmp_path, [0.0], ViewSettings(resolution=32, spp=1))

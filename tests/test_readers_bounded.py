@@ -1,9 +1,9 @@
-"""The shard readers (dataprep.shards.iter_members, dataprep.verify, model.data) refuse what a
+"""The shard readers (dataprep.format.shards.iter_members, dataprep.checks.verify, model.data) refuse what a
 hand-made shard claims instead of allocating it: a 1 TB member in a 1.5 KB tar, a GNU sparse
 8 GiB member, an npz deflating to 4 GiB, a JSON nested 100,000 deep.
 
 Every case is read in one child process whose address space is capped (RLIMIT_AS, CAP bytes:
-the imports of torch, model.data and dataprep.verify peak at ~0.65 GB of it), so a reader that
+the imports of torch, model.data and dataprep.checks.verify peak at ~0.65 GB of it), so a reader that
 allocates what a file claims fails with MemoryError or dies there, and the test fails, instead
 of exhausting this machine. ``test_the_cap_holds`` shows the cap is in force."""
 from __future__ import annotations
@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from conftest import synth_person_shards
-from dataprep.shards import iter_members, write_shard
+from dataprep.format.shards import iter_members, write_shard
 
 ROOT = Path(__file__).resolve().parents[1]
 CAP = 2 << 30
@@ -35,8 +35,8 @@ GiB = 1 << 30
 CHILD = r"""
 import json, sys
 from pathlib import Path
-from dataprep.shards import iter_members
-from dataprep.verify import verify_dataset
+from dataprep.format.shards import iter_members
+from dataprep.checks.verify import verify_dataset
 from model.data import ShardDataset
 
 def loader(folder, skip):

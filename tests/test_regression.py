@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dataprep.verify import verify_dataset
+from dataprep.checks.verify import verify_dataset
 
 sys.path.insert(0, str(Path(__file__).parent / "regression"))
 from stats import JOBS, job_stats, reference_path  # noqa: E402

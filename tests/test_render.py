@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from dataprep.execute import run_job
-from dataprep.jobs import parse_job
-from dataprep.manifest import merge_slice_manifests
-from dataprep.synth import write_synth_hdri, write_synth_person
+from dataprep.jobs.execute import run_job
+from dataprep.jobs.spec import parse_job
+from dataprep.format.manifest import merge_slice_manifests
+from dataprep.synth.procedural import write_synth_hdri, write_synth_person
 
 JOB = {"image": {"resolution": 24}, "camera": {"views_per_scan": 2},
        "render": {"spp": 4}, "lighting": {"hdri": "cycle"},
@@ -83,7 +83,7 @@ def test_rerun_skips_finished_shards_and_changes_nothing(inputs, reference, tmp_
 
 
 def test_another_job_in_the_same_folder_is_refused(inputs, tmp_path):
-    from dataprep.execute import RenderError
+    from dataprep.jobs.execute import RenderError
 
     out = tmp_path / "mixed"
     run_job(parse_job(JOB), *inputs, out, workers=0, progress=False)
@@ -165,10 +165,10 @@ def test_kill_9_mid_job_then_rerun_equals_an_uninterrupted_run(inputs, tmp_path)
 
 
 def test_a_failure_on_the_finishing_thread_fails_only_its_example(inputs, reference, tmp_path, monkeypatch):
-    # Point samples and encoding run beside the rendering (dataprep.worker): an error there must be
+    # Point samples and encoding run beside the rendering (dataprep.jobs.worker): an error there must be
     # recorded against its own example, in task order, and leave the others byte-identical.
-    from dataprep import worker
-    from dataprep.plan import example_seed
+    from dataprep.jobs import worker
+    from dataprep.jobs.plan import example_seed
 
     job = parse_job(JOB)
     doomed = example_seed(job.seed, "bob", 1)

@@ -14,10 +14,10 @@ from pathlib import Path
 import pytest
 
 from dataprep import cli as dataprep_cli
-from dataprep.execute import run_job
-from dataprep.jobs import load_job
-from dataprep.report import SECTIONS, evenly_spaced, write_report
-from dataprep.synth import write_synth_hdri, write_synth_person
+from dataprep.jobs.execute import run_job
+from dataprep.jobs.spec import load_job
+from dataprep.checks.report import SECTIONS, evenly_spaced, write_report
+from dataprep.synth.procedural import write_synth_hdri, write_synth_person
 
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = Path("/usr/bin/chromium")

@@ -2,7 +2,7 @@
 import subprocess
 import sys
 
-from dataprep.synth import write_synth_inputs
+from dataprep.synth.procedural import write_synth_inputs
 
 
 def test_two_processes_render_bit_identical_examples(tmp_path):

@@ -8,10 +8,10 @@ import pytest
 import torch
 from PIL import Image
 
-from dataprep.execute import run_job
-from dataprep.jobs import parse_job
-from dataprep.preview import contact_sheet_size
-from dataprep.synth import write_synth_inputs
+from dataprep.jobs.execute import run_job
+from dataprep.jobs.spec import parse_job
+from dataprep.format.preview import contact_sheet_size
+from dataprep.synth.procedural import write_synth_inputs
 from model import cli
 from model.config import tiny
 from model.diffusion import Diffusion

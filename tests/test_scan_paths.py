@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from dataprep.budget import scan_estimate
-from dataprep.inputs import scan_files
-from dataprep.jobs import JobSpec
-from dataprep.scan import ScanError
-from dataprep.scans import discover_scans, load_scan, load_scan_path
+from dataprep.inputs.budget import scan_estimate
+from dataprep.inputs.inventory import scan_files
+from dataprep.jobs.spec import JobSpec
+from dataprep.inputs.scan import ScanError
+from dataprep.inputs.scans import discover_scans, load_scan, load_scan_path
 
 QUAD = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nf 1/1 2/2 3/3\nf 1/1 3/3 4/4\n"
 

@@ -9,8 +9,8 @@ import pytest
 import trimesh
 from PIL import Image
 
-from dataprep.scan import ScanError
-from dataprep.scans import discover_scans, load_scan, load_scan_path, source_for_path
+from dataprep.inputs.scan import ScanError
+from dataprep.inputs.scans import discover_scans, load_scan, load_scan_path, source_for_path
 
 ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"
 

@@ -4,11 +4,11 @@ import OpenEXR
 import pytest
 
 from conftest import coloured_scan, sphere
-from dataprep.cameras import look_at, orbit_pose, orthographic, perspective
-from dataprep.hdri import load_environment
-from dataprep.observe import observe
-from dataprep.scene import build_scene
-from dataprep.shade import multijitter_count, shade
+from dataprep.render.cameras import look_at, orbit_pose, orthographic, perspective
+from dataprep.inputs.hdri import load_environment
+from dataprep.render.observe import observe
+from dataprep.render.scene import build_scene
+from dataprep.render.shade import multijitter_count, shade
 
 
 def _constant_hdri(path, value):
@@ -88,7 +88,7 @@ def test_same_seed_same_image_and_different_seed_different_noise():
 
 
 def test_swapping_the_hdri_equals_building_the_scene_with_it():
-    from dataprep.hdri import Environment, solid_angle_mean_luminance
+    from dataprep.inputs.hdri import Environment, solid_angle_mean_luminance
 
     rng = np.random.default_rng(0)
     maps = []

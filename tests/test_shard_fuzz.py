@@ -239,7 +239,7 @@ def mutate_exr(rng, data: bytes) -> bytes:
 
 def mutate_member(rng, examples: dict) -> bytes:
     """One member of one example changed, re-packed into a valid tar by write_shard."""
-    from dataprep.shards import write_shard
+    from dataprep.format.shards import write_shard
     key = sorted(examples)[int(rng.integers(len(examples)))]
     ext = ("json", "npz", "exr")[int(rng.integers(3))]
     changed = {k: dict(v) for k, v in examples.items()}
@@ -272,8 +272,8 @@ def fuzz(dataset: Path, count: int, seed: int) -> dict:
     """Mutate ``dataset``'s shard ``count`` times; the summary of what escaped or went wrong."""
     import torch
 
-    from dataprep.shards import iter_members
-    from dataprep.verify import verify_dataset
+    from dataprep.format.shards import iter_members
+    from dataprep.checks.verify import verify_dataset
     from model.data import CorruptExampleError, ResolutionError, ShardDataset
 
     original = (dataset / SHARD).read_bytes()

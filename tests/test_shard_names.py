@@ -13,7 +13,7 @@ import pytest
 import webdataset as wds
 
 from conftest import synth_person_shards
-from dataprep.shards import iter_members, write_shard
+from dataprep.format.shards import iter_members, write_shard
 from model.data import ShardDataset
 
 ROOT = Path(__file__).resolve().parents[1]

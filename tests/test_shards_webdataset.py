@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from dataprep.execute import run_job
-from dataprep.jobs import load_job
-from dataprep.synth import write_synth_inputs
+from dataprep.jobs.execute import run_job
+from dataprep.jobs.spec import load_job
+from dataprep.synth.procedural import write_synth_inputs
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -8,8 +8,8 @@ import pytest
 import trimesh
 from PIL import Image
 
-from dataprep import synth
-from dataprep.colour import srgb_to_linear
+from dataprep.synth import procedural as synth
+from dataprep.format.colour import srgb_to_linear
 
 
 @pytest.fixture(scope="module")

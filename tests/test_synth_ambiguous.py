@@ -1,11 +1,11 @@
 """The ambiguous synthetic people (issue 6's data): identical from the front, different backs."""
 import numpy as np
 
-from dataprep.cameras import framed_camera
-from dataprep.observe import observe
-from dataprep.scene import bounding_sphere, build_scene
-from dataprep.synth import BACK_MODES_SRGB8, write_ambiguous_scans
-from dataprep.views import prepare_scan
+from dataprep.render.cameras import framed_camera
+from dataprep.render.observe import observe
+from dataprep.render.scene import bounding_sphere, build_scene
+from dataprep.synth.procedural import BACK_MODES_SRGB8, write_ambiguous_scans
+from dataprep.render.views import prepare_scan
 
 
 def srgb_decode(byte):

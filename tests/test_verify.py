@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from dataprep.execute import run_job
-from dataprep.exr import decode_example, encode_example
-from dataprep.jobs import load_job
-from dataprep.preview import label_band, tile_scale
-from dataprep.shard_preview import sheet_size, write_dataset_preview
-from dataprep.shards import file_sha256, iter_members, write_shard
-from dataprep.synth import write_synth_inputs
-from dataprep.verify import verify_dataset
+from dataprep.jobs.execute import run_job
+from dataprep.format.exr import decode_example, encode_example
+from dataprep.jobs.spec import load_job
+from dataprep.format.preview import label_band, tile_scale
+from dataprep.checks.shard_preview import sheet_size, write_dataset_preview
+from dataprep.format.shards import file_sha256, iter_members, write_shard
+from dataprep.synth.procedural import write_synth_inputs
+from dataprep.checks.verify import verify_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARD = "shard-000000.tar"
@@ -237,7 +237,7 @@ def test_camera_problems_are_reported(dataset, fault):
 
 
 def test_rendered_cameras_pass_the_camera_checks(rendered):
-    from dataprep.shards import camera_problems
+    from dataprep.format.shards import camera_problems
     for _, members in iter_members(rendered / SHARD):
         assert camera_problems(json.loads(members["json"])["camera"]) == []
 

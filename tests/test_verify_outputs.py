@@ -1,7 +1,7 @@
 """`dataprep verify` passes on everything this project renders (issue 14, item 6).
 
 One job over every bundled and synthetic scan (the shared assets spot and CesiumMan, the synthetic
-person, a rigged GLB under a 0.01-scaled armature) and dataprep.adversarial's meshes (a UV sphere
+person, a rigged GLB under a 0.01-scaled armature) and dataprep.synth.adversarial's meshes (a UV sphere
 whose poles the front and back cameras look along, a grid-faced box, a thin two-sided sheet, a box
 with 8 shared corners), at ci_tiny's 32 px and at 64 px: every example must pass verify's layer,
 value, point and metadata checks with no problem and no warning. Before the watertight pass the
@@ -19,12 +19,12 @@ import numpy as np
 import pytest
 
 from conftest import ASSETS
-from dataprep.adversarial import write_adversarial_scans
-from dataprep.execute import run_job
-from dataprep.jobs import load_job
-from dataprep.shards import read_shard
-from dataprep.synth import write_synth_hdri, write_synth_person
-from dataprep.verify import verify_dataset
+from dataprep.synth.adversarial import write_adversarial_scans
+from dataprep.jobs.execute import run_job
+from dataprep.jobs.spec import load_job
+from dataprep.format.shards import read_shard
+from dataprep.synth.procedural import write_synth_hdri, write_synth_person
+from dataprep.checks.verify import verify_dataset
 from test_gltf_skin import _rigged, _write_glb
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,7 +53,7 @@ def test_verify_passes_on_every_output(scans, tmp_path, resolution, denoise):
     write_synth_hdri(tmp_path / "hdri" / "sky.exr", seed=0)
     job = load_job(ROOT / "render_jobs" / "ci_tiny.toml")
     job = dataclasses.replace(job, image=dataclasses.replace(job.image, resolution=resolution))
-    if denoise:  # the denoised RGB and the raw one kept beside it (dataprep.denoise)
+    if denoise:  # the denoised RGB and the raw one kept beside it (dataprep.render.denoise)
         job = dataclasses.replace(job, render=dataclasses.replace(job.render, denoise="oidn", keep_noisy=True))
     summary = run_job(job, scans, tmp_path / "hdri", tmp_path / "out", workers=0, progress=False)
     assert summary.ok, summary.failures

@@ -1,4 +1,4 @@
-"""dataprep.verify's value checks, one bad value at a time, on a hand-made example whose every value
+"""dataprep.checks.verify's value checks, one bad value at a time, on a hand-made example whose every value
 is known: a good example has no problem, and each damage gives exactly the problem that names it
 and where (the end-to-end verify tests in test_verify.py damage real renders)."""
 from __future__ import annotations
@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dataprep.points import POINT_ARRAYS
-from dataprep.schema import LAYERS, OBSERVATION_LAYERS
-from dataprep.verify import check_layers, check_points
+from dataprep.render.points import POINT_ARRAYS
+from dataprep.format.schema import LAYERS, OBSERVATION_LAYERS
+from dataprep.checks.verify import check_layers, check_points
 
 H = W = 4
 ROW, COL = 1, 2          # the damaged pixel (foreground); (0, 0) is background

@@ -1,6 +1,6 @@
 """Rays through mesh edges (issue 14): every masked pixel has the nearest front and the farthest back hit.
 
-The meshes are dataprep.adversarial's: a UV sphere seen along its pole, whose meridian edges lie
+The meshes are dataprep.synth.adversarial's: a UV sphere seen along its pole, whose meridian edges lie
 under the image diagonals' pixel centres, and a box of axis-aligned grid faces, whose vertices
 lie under pixel centres. Each test first shows that the pixel-centre rays alone (the maps before
 the watertight pass) get some pixels wrong on that input, so a pass cannot come from an easy one.
@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from conftest import coloured_scan, ray_sphere
-from dataprep.adversarial import grid_box, uv_sphere
-from dataprep.cameras import look_at, orthographic, perspective
-from dataprep.observe import DEPTH, _gaps, _pits, _trace, observe, suspicious_pixels, trace_watertight
-from dataprep.scene import build_scene
-from dataprep.shade import shade
+from dataprep.synth.adversarial import grid_box, uv_sphere
+from dataprep.render.cameras import look_at, orthographic, perspective
+from dataprep.render.observe import DEPTH, _gaps, _pits, _trace, observe, suspicious_pixels, trace_watertight
+from dataprep.render.scene import build_scene
+from dataprep.render.shade import shade
 
 R = 0.3
 BOX_LO, BOX_HI = np.array([-0.5, -0.5, -0.25]), np.array([0.5, 0.5, 0.25])

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dataprep.schema import OBSERVATION_LAYERS
-from dataprep.shards import read_shard
+from dataprep.format.schema import OBSERVATION_LAYERS
+from dataprep.format.shards import read_shard
 
 ROOT = Path(__file__).resolve().parents[2]
 JOBS = ("ci_tiny",     # the fixed paths: perspective, yaw 0 / 180, no jitter, fixed light, cycled HDRIs
@@ -32,9 +32,9 @@ def reference_path(job: str) -> Path:
 
 
 def render_job(job: str, out: Path) -> Path:
-    from dataprep.execute import run_job
-    from dataprep.jobs import load_job
-    from dataprep.synth import write_synth_inputs
+    from dataprep.jobs.execute import run_job
+    from dataprep.jobs.spec import load_job
+    from dataprep.synth.procedural import write_synth_inputs
 
     scans, hdris = write_synth_inputs(out / "inputs")
     summary = run_job(load_job(ROOT / "render_jobs" / f"{job}.toml"), scans, hdris, out / "dataset",

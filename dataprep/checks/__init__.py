@@ -1,0 +1,1 @@
+"""What a person checks before training: the verifier, the HTML report, shard contact sheets."""
