@@ -55,7 +55,7 @@ from dataprep.render.views import ViewSettings, camera_for, prepare_scan  # noqa
 
 ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ROOT.parent / "shared" / "assets"
-# Multijitter takes full grids only (dataprep.render.shade.check_sampler): 30 and 132 stand for 32 and 128;
+# Multijitter takes full grids only (dataprep.render.samplers.check_sampler): 30 and 132 stand for 32 and 128;
 # 24 (4 x 6) is where the denoised error first reached raw 64 spp's on every scene.
 SPPS = (4, 8, 16, 24, 30, 64, 132)
 BASELINE_SPP = 64

@@ -46,7 +46,8 @@ from dataprep.inputs.hdri import discover_hdris
 from dataprep.jobs.spec import load_job
 from dataprep.inputs.normals import shading_normals
 from dataprep.jobs.plan import make_plan
-from dataprep.render.points import (POINT_ARRAYS, WINDING_ACCURACY, WINDING_RECHECK_ACCURACY, WINDING_RECHECK_BAND,
+from dataprep.format.point_arrays import POINT_ARRAYS
+from dataprep.render.points import (WINDING_ACCURACY, WINDING_RECHECK_ACCURACY, WINDING_RECHECK_BAND,
                              PointSampler, _barycentric, texture_lookup)
 from dataprep.inputs.scans import discover_scans
 from dataprep.render.scene import bounding_sphere

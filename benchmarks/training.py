@@ -42,8 +42,9 @@ def render_dataset(folder: Path, resolution: int) -> Path:
 
 
 def seconds_per_step(cfg, dataset: Path, out: Path, steps: int, device: str | None) -> dict:
-    result = train(cfg, str(dataset / "shard-*.tar"), out, max_steps=steps, progress=False, device=device)
-    history = result["history"]
+    history = []
+    train(cfg, str(dataset / "shard-*.tar"), out, max_steps=steps, progress=False, device=device,
+          on_step=history.append)
     batch = cfg.train.batch_size
     elapsed = [r["step"] * batch / r["examples_per_s"] for r in history]  # the trainer's clock at each step
     per_step = (elapsed[-1] - elapsed[WARMUP - 1]) / (len(history) - WARMUP)

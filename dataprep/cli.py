@@ -2,7 +2,7 @@
 
     dataprep synth --out data/synth               # a synthetic person + HDRI
     dataprep view --scan data/synth/scans/synth_person --hdri data/synth/hdri/synth_sky.exr --out out/v
-    dataprep demo --out out/demo                  # synth -> render -> verify -> preview, end to end
+    dataprep demo --out out/demo                  # end to end, synth -> ... -> sample (pipeline.cli adds it)
     dataprep render --scans DIR --hdri DIR [--job render_jobs/default.toml] [--out out/render]
     dataprep merge-manifests out/render            # after all slices of a batch array finished
     dataprep verify out/render                     # manifest vs shards, format and value checks
@@ -14,11 +14,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 from dataprep.inputs.scan import ScanError
-from dataprep.render.shade import SAMPLERS
+from dataprep.render.samplers import SAMPLERS
 from dataprep.jobs.execute import Interrupted, OutputStopped, RenderError
 from dataprep.format.exr import ExrError
 from dataprep.format.shards import ShardError
@@ -142,48 +141,6 @@ def _render(args) -> int:
     return 0
 
 
-DEMO_JOB = Path(__file__).resolve().parents[1] / "render_jobs" / "train_tiny.toml"
-
-
-def _demo(args) -> int:
-    """The main job end to end on the procedural person: what the README's first command runs."""
-    from dataprep.jobs.execute import run_job
-    from dataprep.jobs.spec import load_job
-    from dataprep.checks.shard_preview import write_dataset_preview
-    from dataprep.synth.procedural import write_synth_inputs
-    from dataprep.checks.verify import verify_dataset
-
-    start = time.perf_counter()
-    scans, hdris = write_synth_inputs(args.out / "inputs")
-    dataset = args.out / "dataset"
-    summary = run_job(load_job(args.job), scans, hdris, dataset, workers=1)
-    report = verify_dataset(dataset)
-    for line in report.problems:
-        print(f"problem: {line}", file=sys.stderr)
-    preview = write_dataset_preview(dataset, args.out / "preview.png", max_examples=4)
-    result = {"dataset": str(dataset), "examples": summary.examples, "failures": len(summary.failures),
-              "broken_shards": len(summary.broken_shards), "verify_problems": len(report.problems),
-              "preview": str(args.out / "preview.png"), "previewed": preview}
-    if args.train_steps > 0 and summary.ok and report.ok:
-        from model.config import tiny
-        from model.train import train
-        trained = train(tiny(), dataset, args.out / "run", max_steps=args.train_steps)
-        first, last = trained["history"][0], trained["history"][-1]
-        result["training"] = {"steps": trained["step"], "checkpoint": trained["checkpoint"],
-                              "loss_first": round(first["loss"], 4), "loss_last": round(last["loss"], 4)}
-        # ... and sample from it: 3 plausible humans for the first example's image.
-        from model.sample import from_shard_example, load_model, sample, write_outputs
-        model, cfg = load_model(trained["checkpoint"])
-        cond = from_shard_example(dataset, preview[0], cfg)
-        drawn = sample(model, cfg, cond, num_samples=3, steps=20, mesh_resolution=96)
-        written = write_outputs(model, cond, drawn, args.out / "samples")
-        result["sampling"] = {"key": cond.key, "out": str(args.out / "samples"), "meshes": written["meshes"],
-                              "seconds_per_sample": round(drawn["seconds"]["per_sample"], 2)}
-    result["seconds"] = round(time.perf_counter() - start, 1)
-    print(json.dumps(result, indent=1))
-    return 0 if summary.ok and report.ok else 1
-
-
 def _dataset_report(args) -> int:
     from dataprep.checks.report import write_report
     stats = write_report(args.out_dir, args.out, max_decoded=args.max_decoded, thumbnails=args.thumbnails)
@@ -192,7 +149,8 @@ def _dataset_report(args) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
+    """The parser of every dataprep stage, and its subcommands (pipeline.cli adds ``demo``)."""
     parser = argparse.ArgumentParser(prog="dataprep", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
 
@@ -207,11 +165,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hdri", type=Path, default=None, help=".exr or .hdr; default: uniform white")
     p.add_argument("--out", type=Path, required=True)
     _add_view_settings(p)
-
-    p = commands.add_parser("demo", help="synth -> render -> verify -> preview -> train on the bundled synthetic data")
-    p.add_argument("--out", type=Path, default=Path("out/demo"))
-    p.add_argument("--job", type=Path, default=DEMO_JOB, help="TOML job spec (default: render_jobs/train_tiny.toml)")
-    p.add_argument("--train-steps", type=int, default=50, help="steps of `model train --config tiny` (then 3 samples of one example); 0 skips both")
 
     p = commands.add_parser("render", help="render a dataset of WebDataset EXR shards from a job spec")
     p.add_argument("--scans", type=Path, required=True, help="folder of scans (one subfolder or mesh each)")
@@ -253,18 +206,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-decoded", type=_positive_int, default=2000,
                    help="decode the EXRs of at most this many examples, evenly spaced (mask and depth statistics)")
     p.add_argument("--thumbnails", type=int, default=24, help="thumbnails shown, among the decoded examples")
+    return parser, commands
 
-    args = parser.parse_args(argv)
+
+def main(argv: list[str] | None = None) -> int:
+    return run(build_parser()[0].parse_args(argv))
+
+
+def run(args, commands: dict | None = None) -> int:
+    """Run one parsed command, its errors as messages and exit codes. ``commands``: more commands
+    by name (a function of args -> exit code), the ones that sit above dataprep (pipeline.cli)."""
     try:
-        if args.command == "synth":
+        if commands and args.command in commands:
+            return commands[args.command](args)
+        elif args.command == "synth":
             from dataprep.synth.procedural import write_synth_inputs
             scans, hdris = write_synth_inputs(args.out, seed=args.seed, ambiguous=args.ambiguous)
             print(f"wrote {scans} and {hdris}")
         elif args.command == "view":
             timings = render_scan_file(args.scan, args.hdri, args.out, _yaws(args.views), _settings(args))
             _report(args.out, timings, args.views)
-        elif args.command == "demo":
-            return _demo(args)
         elif args.command == "render":
             return _render(args)
         elif args.command == "verify":

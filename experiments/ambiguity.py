@@ -34,18 +34,17 @@ import torch
 
 from dataprep.jobs.execute import run_job
 from dataprep.jobs.spec import load_job
-from dataprep.format.shards import read_shard
 from dataprep.synth.procedural import write_ambiguous_scans, write_synth_hdri
 from model import config as model_config
 from model import losses, machine
-from model.data import expand_shards
 from model.diffusion import Diffusion
 from model.metrics import angular_error_deg, psnr
 from model.normalise import ALBEDO, NORMALS
-from model.sample import conditioning_from_example, load_model, sample
+from model.sample import load_model, sample
 from model.train import train
 
 from . import figures, gains, modes
+from .people import load_test_inputs
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN_JOB = ROOT / "render_jobs" / "ambiguity_train.toml"
@@ -186,9 +185,9 @@ def _train_one(name: str, cfg, shards: Path, run: Path, threads: int) -> None:
     spent = json.loads(record.read_text()) if record.is_file() else {"seconds": 0.0, "steps": 0}
     start = time.perf_counter()
     result = train(cfg, shards, run, resume=True, progress=False)
-    if result["history"]:
+    if result["steps_run"]:
         spent = {"seconds": spent["seconds"] + time.perf_counter() - start,
-                 "steps": spent["steps"] + len(result["history"]), "threads": threads}
+                 "steps": spent["steps"] + result["steps_run"], "threads": threads}
         record.write_text(json.dumps(spent))
 
 
@@ -217,18 +216,6 @@ def train_models(out: Path, preset: Preset, log, variant: str = "default", names
         timing[name] = {**spent, "s_per_step": spent["seconds"] / max(1, spent["steps"])}
         log(f"train {name}: {spent['steps']} steps, {spent['seconds']:.0f} s")
     return timing
-
-
-def load_test_inputs(out: Path, cfg) -> dict:
-    """mode -> Conditioning of that person's test view (its own image and its own true x0)."""
-    conds = {}
-    for path in expand_shards(out / "data" / "test"):
-        for example in read_shard(path):
-            conds[example.meta["scan"]["id"].removeprefix("back_")] = conditioning_from_example(example, cfg)
-    missing = set(modes.MODES) - set(conds)
-    if missing:
-        raise RuntimeError(f"{out / 'data' / 'test'}: no test view of {sorted(missing)}")
-    return {name: conds[name] for name in modes.MODES}
 
 
 def channels_last(x: torch.Tensor) -> np.ndarray:

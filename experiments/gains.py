@@ -34,6 +34,8 @@ import torch
 from model.diffusion import Diffusion
 from model.normalise import ALBEDO, DEPTHS, NORMALS
 
+from .people import load_test_inputs
+
 # Observation type -> (its back channels, the factor whose pairs differ in it).
 TYPES = {"depth": (DEPTHS[1], "shape"), "normals": (NORMALS[1], "shape"), "colour": (ALBEDO[1], "colour")}
 PAIRS = {"shape": (("plain_blue", "pack_blue"), ("plain_red", "pack_red")),
@@ -167,7 +169,6 @@ def measure_checkpoint(checkpoint, data_run, *, surface: bool = False, use_ema: 
     (``data_run``/data/test) as the four people."""
     from model.sample import load_model
 
-    from .ambiguity import load_test_inputs
     model, cfg = load_model(checkpoint, use_ema=use_ema)
     conds = load_test_inputs(data_run, cfg)
     first = next(iter(conds.values()))

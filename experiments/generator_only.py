@@ -23,10 +23,11 @@ from model.config import apply_overrides
 from model.data import expand_shards, make_loader
 from model.diffhuman import DiffHuman
 from model.diffusion import Diffusion
-from model.losses import channels_last, masked_x0_mse, timestep_weight
+from model.losses import channels_last, masked_x0_mse, timestep_weight, x0_channel_weights
 
 from . import gains
-from .ambiguity import PRESETS, load_test_inputs, model_configs
+from .ambiguity import PRESETS, model_configs
+from .people import load_test_inputs
 
 
 def overrides(pairs: list[str]) -> dict:
@@ -59,7 +60,7 @@ def run(data: Path, steps: int, seed: int, changes: dict, log=print) -> list[dic
         t = diffusion.sample_t(x0.shape[0], generator)
         x_t = diffusion.q_sample(x0, t, mask, torch.randn(x0.shape, generator=generator))
         x0_bar = model.generate(model.features(x_t, image, t)[0], t)
-        loss = masked_x0_mse(channels_last(x0_bar), channels_last(x0), mask[:, 0] > 0, model.x0_weights,
+        loss = masked_x0_mse(channels_last(x0_bar), channels_last(x0), mask[:, 0] > 0, x0_channel_weights(cfg.observations),
                              timestep_weight(diffusion, t, cfg))
         optimizer.zero_grad()
         loss.backward()

@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg = load_config(args.config)
             result = train(cfg, args.shards, args.out, resume=args.resume, max_steps=args.max_steps,
                            progress=not args.no_progress, device=args.device, skip_corrupt=args.skip_corrupt)
-            last = result["history"][-1] if result["history"] else {}
+            last = result["last"] or {}
             print(json.dumps({"step": result["step"], "checkpoint": result["checkpoint"],
                               "last": {k: round(v, 5) for k, v in last.items() if isinstance(v, float)}}, indent=1))
     except (ExrError, ValueError, FileNotFoundError) as error:

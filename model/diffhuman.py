@@ -15,11 +15,9 @@ from torch import nn
 
 from .config import Config
 from .fields import ConditionedField, SDFField, ShadingNet
-from .normalise import ALBEDO, DEPTHS, NORMALS, SCENE_HALF_EXTENT_M, observed_channels, srgb_encode, x0_half_range
+from .normalise import ALBEDO, DEPTHS, NORMALS, SCENE_HALF_EXTENT_M, X0_CHANNELS, observed_channels, srgb_encode, x0_half_range
 from .tracing import implicit_points, trace_front_and_back
 from .unet import FeatureNet, GeneratorNet
-
-OBS_CHANNELS = 14
 
 
 class DiffHuman(nn.Module):
@@ -35,14 +33,6 @@ class DiffHuman(nn.Module):
         self.register_buffer("observed", torch.from_numpy(observed_channels(obs)), persistent=False)
         half = torch.from_numpy(x0_half_range(obs.depth_scale_m)) * self.observed
         self.register_buffer("x0_half_range", half.view(1, -1, 1, 1), persistent=False)
-        from .losses import x0_channel_weights   # losses imports this module
-        self.register_buffer("x0_weights", x0_channel_weights(obs), persistent=False)
-
-    def forward(self, batch: dict, diffusion, cfg: Config, generator: torch.Generator) -> dict:
-        """Every loss term for one batch (model.losses). Training calls the model through this
-        forward so that DistributedDataParallel sees one forward and one backward per step."""
-        from .losses import training_losses
-        return training_losses(self, batch, diffusion, cfg, generator)
 
     # -- the paper's building blocks -------------------------------------------------------
     def features(self, x_t, image, t):
@@ -93,7 +83,7 @@ class DiffHuman(nn.Module):
                 out.append((points, albedo, torch.nn.functional.normalize(grad, dim=-1)))
             hit_front = traced.hit_front
             hit_back = traced.hit_back & hit_front  # background in every map where the front misses
-            values = torch.zeros(*uv.shape[:2], OBS_CHANNELS, device=uv.device, dtype=traced.directions.dtype)
+            values = torch.zeros(*uv.shape[:2], X0_CHANNELS, device=uv.device, dtype=traced.directions.dtype)
             for side, (points, albedo, normals) in enumerate(out):
                 values[..., ALBEDO[side]] = 2 * albedo - 1
                 values[..., NORMALS[side]] = normals

@@ -13,14 +13,19 @@ each term to the paper's equation.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from .config import Config
-from .diffhuman import DiffHuman
 from .diffusion import Diffusion
-from .normalise import ALBEDO, DEPTHS, NORMALS, SCENE_HALF_EXTENT_M, TYPES, observed_channels
+from .normalise import ALBEDO, DEPTHS, NORMALS, SCENE_HALF_EXTENT_M, TYPES, X0_CHANNELS, observed_channels
 from .tracing import pixel_rays
+
+if TYPE_CHECKING:   # the objective takes the networks; they never need the objective
+    from .diffhuman import DiffHuman
 
 TERMS = ("vlb_render", "vlb_generate", "shaded_render", "shaded_generate", "surface_sdf", "surface_albedo",
          "surface_normal", "near_inout", "near_albedo", "eikonal", "mask")
@@ -37,7 +42,7 @@ def x0_channel_weights(obs) -> torch.Tensor:
     unit, (unit / 0.25 m)^2 gives back the squared errors of depth over 0.25 m: the unit sets how
     clearly x_t shows depth, this weight what depth errors cost (docs/ambiguity.md)."""
     keep = observed_channels(obs)
-    weights = torch.zeros(14)
+    weights = torch.zeros(X0_CHANNELS)
     if obs.loss_average == "channel":
         weights[torch.from_numpy(keep)] = 1.0 / keep.sum()
     else:
@@ -165,7 +170,7 @@ def deterministic_input(like: torch.Tensor, diffusion: Diffusion) -> tuple[torch
     return torch.zeros_like(like), torch.full((like.shape[0],), diffusion.T, dtype=torch.long, device=like.device)
 
 
-def training_losses(model: DiffHuman, batch: dict, diffusion: Diffusion, cfg: Config,
+def training_losses(model: "DiffHuman", batch: dict, diffusion: Diffusion, cfg: Config,
                     generator: torch.Generator) -> dict[str, torch.Tensor]:
     """Every term of the loss table for one batch (unweighted), keyed as in TERMS."""
     x0, mask, image, K, z_ref = (batch[k] for k in ("x0", "mask", "image", "K", "z_ref"))
@@ -193,7 +198,7 @@ def training_losses(model: DiffHuman, batch: dict, diffusion: Diffusion, cfg: Co
 
     fg = mask[:, 0] > 0
     x0_cl, image01 = channels_last(x0), (channels_last(image) + 1) / 2
-    weights = model.x0_weights          # x0_channel_weights(cfg.observations), computed once per model
+    weights = x0_channel_weights(cfg.observations).to(device)
     per_t = timestep_weight(diffusion, t, cfg)
     losses = {"vlb_generate": masked_x0_mse(channels_last(x0_bar), x0_cl, fg, weights, per_t)}
     albedo_bar, normals_bar = shading_inputs(channels_last(x0_bar))
@@ -227,6 +232,18 @@ def training_losses(model: DiffHuman, batch: dict, diffusion: Diffusion, cfg: Co
     losses["near_albedo"] = albedo_loss(a_n, batch["near_albedo"])
     losses["eikonal"] = eikonal_loss(torch.cat([grad_s, grad_n], dim=1))
     return losses
+
+
+class Objective(nn.Module):
+    """The model with its training objective, as the one module DistributedDataParallel wraps:
+    one forward (every loss term) and one backward per step. Its parameters are the model's."""
+
+    def __init__(self, model: "DiffHuman", diffusion: Diffusion, cfg: Config):
+        super().__init__()
+        self.model, self.diffusion, self.cfg = model, diffusion, cfg
+
+    def forward(self, batch: dict, generator: torch.Generator) -> dict[str, torch.Tensor]:
+        return training_losses(self.model, batch, self.diffusion, self.cfg, generator)
 
 
 def weighted_total(losses: dict[str, torch.Tensor], cfg: Config) -> torch.Tensor:

@@ -33,10 +33,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dataprep.format.schema import OBSERVATION_LAYERS
+from dataprep.format.schema import OBSERVATION_CHANNELS, OBSERVATION_LAYERS
 
 SCENE_HALF_EXTENT_M = 1.0     # metres either side of the scan centre: the field's unit, the tracing and mesh volume
 BACKGROUND = 0.0              # x0 value outside the mask, in normalised units
+X0_CHANNELS = OBSERVATION_CHANNELS   # x0's channel count (14), from the schema
 # Channel slices of x0, from the schema (3+3+3+3+1+1).
 _offsets = np.cumsum([0] + [len(layer.channels) for layer in OBSERVATION_LAYERS])
 SLICES = {layer.name: slice(int(a), int(b)) for layer, a, b in zip(OBSERVATION_LAYERS, _offsets[:-1], _offsets[1:])}
@@ -54,7 +55,7 @@ def reference_depth(cam_to_world: np.ndarray) -> float:
 def x0_half_range(depth_scale_m: float) -> np.ndarray:
     """Per channel of x0 (14,), the largest |value|: 1 for albedo and normals, the scene volume
     in depth units (SCENE_HALF_EXTENT_M / depth_scale_m) for depth. x0 lies in [-r, r]."""
-    half = np.ones(14, np.float32)
+    half = np.ones(X0_CHANNELS, np.float32)
     for s in DEPTHS:
         half[s] = SCENE_HALF_EXTENT_M / depth_scale_m
     return half
@@ -62,7 +63,7 @@ def x0_half_range(depth_scale_m: float) -> np.ndarray:
 
 def _per_channel(z_ref: float, depth_scale_m: float) -> tuple[np.ndarray, np.ndarray]:
     """normalise_x0's map as one affine per channel: x -> x * scale + offset (then clipped)."""
-    scale, offset = np.ones(14, np.float32), np.zeros(14, np.float32)
+    scale, offset = np.ones(X0_CHANNELS, np.float32), np.zeros(X0_CHANNELS, np.float32)
     for s in ALBEDO:
         scale[s], offset[s] = 2.0, -1.0
     for s in DEPTHS:
@@ -82,7 +83,7 @@ def normalise_x0(x0, mask, z_ref: float, depth_scale_m: float, channel_axis: int
     scale, offset = _per_channel(z_ref, depth_scale_m)
     half = x0_half_range(depth_scale_m)
     shape = [1] * np.ndim(x0)
-    shape[channel_axis] = 14
+    shape[channel_axis] = X0_CHANNELS
     if isinstance(x0, torch.Tensor):
         scale, offset = torch.from_numpy(scale).view(shape), torch.from_numpy(offset).view(shape)
         half = torch.from_numpy(half).view(shape)
@@ -112,7 +113,7 @@ def observed_channels(obs) -> np.ndarray:
     """Which of x0's 14 channels the model diffuses, (14,) bool, from a config's ``observations``
     (its ``albedo``/``normals``/``depth``/``back`` switches: the paper's observation-set ablation).
     The others hold BACKGROUND in x0, x_t and every prediction, like the background pixels."""
-    keep = np.zeros(14, bool)
+    keep = np.zeros(X0_CHANNELS, bool)
     for name, on in (("albedo", obs.albedo), ("normal", obs.normals), ("depth", obs.depth)):
         if on:
             for side, s in enumerate(TYPES[name]):

@@ -26,7 +26,7 @@ from .data import expand_shards
 from .diffhuman import DiffHuman
 from .diffusion import Diffusion
 from .meshing import export_mesh, extract_mesh, person_bounds
-from .normalise import (ALBEDO, DEPTHS, NORMALS, denormalise_x0, normalise_x0, reference_depth, tone_map,
+from .normalise import (ALBEDO, DEPTHS, NORMALS, SLICES, X0_CHANNELS, denormalise_x0, normalise_x0, reference_depth, tone_map,
                         srgb_encode, x0_half_range)
 from .samplers import ddim_sample, guided, initial_noise
 from .train import load_checkpoint
@@ -121,7 +121,7 @@ def render_image(model: DiffHuman, features, K, z_ref, mask, chunk: int = 2048) 
     to the data's range."""
     b, _, h, w = mask.shape
     field = model.field(features, K, z_ref)
-    out = torch.zeros(b, 14, h, w)
+    out = torch.zeros(b, X0_CHANNELS, h, w)
     rows, cols = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
     uv = torch.stack([cols.reshape(-1), rows.reshape(-1)], -1).float()
     for start in range(0, h * w, chunk):
@@ -130,7 +130,7 @@ def render_image(model: DiffHuman, features, K, z_ref, mask, chunk: int = 2048) 
             values, hit_front, hit_back, _, _ = model.render_pixels(field, K, z_ref, part)
         values = values.detach()
         values[~hit_front] = 0.0
-        out.view(b, 14, -1)[:, :, start:start + chunk] = values.permute(0, 2, 1)
+        out.view(b, X0_CHANNELS, -1)[:, :, start:start + chunk] = values.permute(0, 2, 1)
     bound = torch.from_numpy(x0_half_range(model.cfg.observations.depth_scale_m)).view(1, -1, 1, 1)
     out = torch.minimum(torch.maximum(out, -bound), bound)
     return torch.where(mask > 0, out, torch.zeros_like(out))
@@ -149,7 +149,7 @@ def sample(model: DiffHuman, cfg: Config, cond: Conditioning, *, num_samples: in
     if cfg.diffusion.deterministic:
         steps = 1  # one prediction from (x_t = 0, t = T): every "sample" is the same answer
     seeds = [seed + i for i in range(num_samples)]
-    x_T, generators = initial_noise((14, *cond.mask.shape[2:]), seeds)
+    x_T, generators = initial_noise((X0_CHANNELS, *cond.mask.shape[2:]), seeds)
     trace, timings = {}, []
     start = time.perf_counter()
     # Channels outside the observation set (an ablation) are held at BACKGROUND like the background.
@@ -189,9 +189,7 @@ def _layers(x0_sample: torch.Tensor, cond: Conditioning, shaded: np.ndarray, dep
     mask = cond.mask[0, 0].numpy() > 0
     values = denormalise_x0(x0_sample.permute(1, 2, 0).numpy(), float(cond.z_ref), depth_scale_m)
     values[~mask] = 0.0
-    names = ("albedo_front", "albedo_back", "normal_front", "normal_back", "depth_front", "depth_back")
-    slices = (ALBEDO[0], ALBEDO[1], NORMALS[0], NORMALS[1], DEPTHS[0], DEPTHS[1])
-    layers = {name: values[..., s] for name, s in zip(names, slices)}
+    layers = {name: values[..., s] for name, s in SLICES.items()}
     layers["mask"] = mask[..., None].astype(np.float32)
     layers["rgb"] = np.concatenate([shaded * mask[..., None], mask[..., None]], axis=-1).astype(np.float32)
     return layers

@@ -12,6 +12,7 @@ import math
 import os
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -24,7 +25,7 @@ from .data import expand_shards, make_loader
 from .diffhuman import DiffHuman
 from .diffusion import Diffusion
 from .ema import EMA
-from .losses import weighted_total
+from .losses import Objective, weighted_total
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -65,7 +66,13 @@ def load_checkpoint(path: Path) -> dict:
 
 
 def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: int | None = None,
-          progress: bool = True, device: str | None = None, skip_corrupt: bool = False) -> dict:
+          progress: bool = True, device: str | None = None, skip_corrupt: bool = False,
+          on_step: Callable[[dict], None] | None = None) -> dict:
+    """Train (or resume) a run in ``out``. Each step's record (loss terms, lr, grad norm, throughput)
+    goes to metrics.jsonl every ``train.log_every`` steps and, when given, to ``on_step``; none is
+    kept here (the paper's 500k steps would be 500k records). Returns the final step, the steps
+    this call ran, its first and last records, the checkpoint path, the rank and a digest of the
+    parameters."""
     dist = distributed.setup(device)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -89,8 +96,9 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
         ema.load_state_dict(state["ema"])
         optimizer.load_state_dict(state["optimizer"])
         step = int(state["step"])
-    wrapped = DistributedDataParallel(model) if dist.enabled else model
     diffusion = Diffusion(cfg.diffusion)
+    objective = Objective(model, diffusion, cfg)
+    objective = DistributedDataParallel(objective) if dist.enabled else objective
     shard_paths = expand_shards(shards)
     total_steps = max_steps if max_steps is not None else cfg.train.max_steps
     epoch_steps = cfg.train.checkpoint_every
@@ -98,7 +106,8 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
     if dist.is_main:
         (out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1, sort_keys=True) + "\n")
     board = _tensorboard(out) if dist.is_main else None
-    history = []
+    first = last = None
+    steps_run = 0
     bar = tqdm(total=total_steps, initial=step, unit="step", disable=not (progress and dist.is_main))
     start = time.perf_counter()
     try:
@@ -114,7 +123,7 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
                 batch = {k: v.to(dist.device) if torch.is_tensor(v) else v for k, v in next(batches).items()}
                 for group in optimizer.param_groups:
                     group["lr"] = lr_at(step, cfg)
-                losses = wrapped(batch, diffusion, cfg, step_generator(cfg.train.seed, dist.rank, step))
+                losses = objective(batch, step_generator(cfg.train.seed, dist.rank, step))
                 for name, value in losses.items():
                     if not torch.isfinite(value):
                         raise NonFiniteLoss(f"loss term {name!r} is {value.item()} at step {step} "
@@ -132,7 +141,9 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
                           "grad_norm": float(grad_norm), **{k: v.item() for k, v in losses.items()},
                           "examples_per_s": step * cfg.train.batch_size * dist.world_size /
                           max(1e-9, time.perf_counter() - start)}
-                history.append(record)
+                first, last, steps_run = first or record, record, steps_run + 1
+                if on_step is not None:
+                    on_step(record)
                 if dist.is_main and (step % cfg.train.log_every == 0 or step == total_steps):
                     with open(log_path, "a") as f:
                         f.write(json.dumps(record) + "\n")
@@ -149,8 +160,8 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
         if board is not None:
             board.close()
         distributed.teardown()
-    return {"step": step, "history": history, "checkpoint": str(checkpoint), "rank": dist.rank,
-            "param_sha256": parameter_digest(model)}
+    return {"step": step, "steps_run": steps_run, "first": first, "last": last, "checkpoint": str(checkpoint),
+            "rank": dist.rank, "param_sha256": parameter_digest(model)}
 
 
 def _tensorboard(out: Path):

@@ -20,8 +20,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from model.config import NetworkConfig
-
-X0_CHANNELS = 14      # A^F, A^B, N^F, N^B, D^F, D^B = 3+3+3+3+1+1 (model.normalise.SLICES)
+from model.normalise import X0_CHANNELS
 IMAGE_CHANNELS = 3    # the conditioning image I
 
 

@@ -8,6 +8,8 @@ from model.config import load_config
 from model.train import train
 
 shards, config, out = sys.argv[1], sys.argv[2], Path(sys.argv[3])
-result = train(load_config(config), shards, out, max_steps=int(sys.argv[4]), progress=False, device="cpu")
+losses = []
+result = train(load_config(config), shards, out, max_steps=int(sys.argv[4]), progress=False, device="cpu",
+               on_step=lambda record: losses.append(record["loss"]))
 (out / f"rank{result['rank']}.json").write_text(json.dumps({"digest": result["param_sha256"], "step": result["step"],
-                                                             "loss": [h["loss"] for h in result["history"]]}))
+                                                             "loss": losses}))

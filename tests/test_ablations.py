@@ -79,9 +79,10 @@ def test_ablation_trains_and_never_diffuses_its_missing_channels(shards, tmp_pat
     control[:, observed] += 0.5
     assert x0_losses(control)[0] != base[0]
 
-    result = train(cfg, shards, tmp_path / "run", progress=False)
-    assert result["step"] == 4
-    assert all(np.isfinite(v) for row in result["history"] for k, v in row.items() if k != "step")
+    history = []
+    result = train(cfg, shards, tmp_path / "run", progress=False, on_step=history.append)
+    assert result["step"] == 4 and len(history) == 4
+    assert all(np.isfinite(v) for row in history for k, v in row.items() if k != "step")
     model, cfg = load_model(Path(result["checkpoint"]))
     cond = from_shard_example(shards, "synth_person_v000", cfg)
     out = sample(model, cfg, cond, num_samples=2, steps=3, mesh_resolution=32, render_surface=True)

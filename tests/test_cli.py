@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from dataprep import cli as dataprep_cli
+from pipeline import cli as pipeline_cli
 from dataprep.format.exr import read_example
 from dataprep.synth.procedural import HEIGHT_M
 from model import cli as model_cli
@@ -154,7 +155,7 @@ def test_model_inspect_prints_every_layer_and_the_14_channel_observation_set(vie
 def test_demo_renders_verifies_and_previews_a_dataset(tmp_path, capsys):
     out = tmp_path / "demo"
     job = Path(__file__).resolve().parents[1] / "render_jobs" / "ci_tiny.toml"
-    assert dataprep_cli.main(["demo", "--out", str(out), "--job", str(job), "--train-steps", "0"]) == 0
+    assert pipeline_cli.main(["demo", "--out", str(out), "--job", str(job), "--train-steps", "0"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert (out / "inputs" / "scans" / "synth_person" / "synth_person.obj").is_file()
     assert (out / "inputs" / "hdri" / "synth_sky.exr").is_file()
@@ -168,7 +169,7 @@ def test_demo_with_training_samples_from_its_checkpoint(tmp_path, capsys):
     """The README's main command end to end (its default job; 2 training steps instead of 50):
     render, verify, train, then sample 3 humans from the checkpoint."""
     out = tmp_path / "demo"
-    assert dataprep_cli.main(["demo", "--out", str(out), "--train-steps", "2"]) == 0
+    assert pipeline_cli.main(["demo", "--out", str(out), "--train-steps", "2"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["verify_problems"] == 0 and report["training"]["steps"] == 2
     assert report["sampling"]["key"] == report["previewed"][0]

@@ -11,7 +11,8 @@ import trimesh
 from scipy import ndimage
 
 from dataprep.render.cameras import orbit_pose, perspective
-from dataprep.render.points import POINT_ARRAYS, PointSettings, sample_points, texture_lookup
+from dataprep.format.point_arrays import POINT_ARRAYS
+from dataprep.render.points import PointSettings, sample_points, texture_lookup
 from dataprep.inputs.scan import Scan
 
 R = 0.5          # sphere radius, metres
@@ -58,9 +59,7 @@ def test_point_arrays_table_matches_output():
     assert settings.near == nn
     for name, dtype, shape, meaning in POINT_ARRAYS:
         assert out[name].dtype == np.dtype(dtype), name
-        expected = {"Ns": ns, "Nn": nn}[shape.strip("()").split(",")[0]]
-        assert out[name].shape[0] == expected, name
-        assert out[name].shape[1:] == ((3,) if ", 3)" in shape else ()), name
+        assert out[name].shape == ({"Ns": ns, "Nn": nn}[shape[0]], *shape[1:]), name
         assert meaning
     assert np.array_equal(np.bincount(out["near_kind"]), [50, 50, 50, 30])
     assert np.array_equal(out["near_kind"], np.sort(out["near_kind"]))  # sigma 0 first, uniform last

@@ -8,7 +8,8 @@ from dataprep.render.cameras import look_at, orbit_pose, orthographic, perspecti
 from dataprep.inputs.hdri import load_environment
 from dataprep.render.observe import observe
 from dataprep.render.scene import build_scene
-from dataprep.render.shade import multijitter_count, shade
+from dataprep.render.samplers import multijitter_count
+from dataprep.render.shade import shade
 
 
 def _constant_hdri(path, value):

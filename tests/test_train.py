@@ -112,7 +112,8 @@ def test_tiny_config_drives_every_loss_term_down(shards, tmp_path):
     steps = 400
     cfg = load_config(str(_config(tmp_path, max_steps=steps, checkpoint_every=200, log_every=1, warmup_steps=20,
                                   lr=1e-3)))
-    history = train(cfg, shards, tmp_path / "learn", progress=False)["history"]
+    history = []
+    train(cfg, shards, tmp_path / "learn", progress=False, on_step=history.append)
     window = 40
     stuck = []
     for term in TERMS:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dataprep.render.points import POINT_ARRAYS
+from dataprep.format.point_arrays import POINT_ARRAYS
 from dataprep.format.schema import LAYERS, OBSERVATION_LAYERS
 from dataprep.checks.verify import check_layers, check_points
 

@@ -47,7 +47,7 @@ import numpy as np
 
 from dataprep.format.exr import ExrError, decode_example
 from dataprep.format.manifest import MANIFEST
-from dataprep.render.points import POINT_ARRAYS
+from dataprep.format.point_arrays import POINT_ARRAYS
 from dataprep.format.schema import LAYERS, OBSERVATION_LAYERS, OPTIONAL_LAYERS, SCHEMA_VERSION
 from dataprep.format.shards import (EXTENSIONS, ShardError, camera_problems, check_exr_size, decode_json, decode_npz, file_sha256,
                      iter_members)
@@ -142,33 +142,31 @@ def check_layers(layers: dict[str, np.ndarray], resolution: int | None = None) -
     return problems
 
 
-_SHAPES = {name: shape for name, _, shape, _ in POINT_ARRAYS}
-_DTYPES = {name: np.dtype(dtype) for name, dtype, _, _ in POINT_ARRAYS}
+_ARRAYS = {array.name: array for array in POINT_ARRAYS}
 
 
 def check_points(points: dict[str, np.ndarray], settings: dict | None = None) -> tuple[list[str], list[str]]:
     """(problems, warnings) of one example's point arrays; ``settings`` is the job's ``points``
     table (``surface``, ``near_per_sigma``, ``sigmas_m``, ``uniform``) when known."""
     problems, warnings = [], []
-    missing = [name for name in _SHAPES if name not in points]
+    missing = [name for name in _ARRAYS if name not in points]
     if missing:
         problems.append(f"npz lacks arrays {missing}")
-    extra = sorted(set(points) - set(_SHAPES))
+    extra = sorted(set(points) - set(_ARRAYS))
     if extra:
         warnings.append(f"npz has arrays not in POINT_ARRAYS: {extra}")
     counts: dict[str, int] = {}  # "Ns" / "Nn" -> length
     good = {}
-    for name, shape in _SHAPES.items():
+    for name, declared in _ARRAYS.items():
         if name not in points:
             continue
         array = points[name]
-        symbol = shape.strip("()").split(",")[0].strip()
-        want_3 = shape.replace(" ", "").endswith(",3)")
-        if array.dtype != _DTYPES[name]:
-            problems.append(f"npz {name} is {array.dtype}, expected {_DTYPES[name]}")
+        symbol = declared.shape[0]
+        if array.dtype != np.dtype(declared.dtype):
+            problems.append(f"npz {name} is {array.dtype}, expected {np.dtype(declared.dtype)}")
             continue
-        if (want_3 and (array.ndim != 2 or array.shape[1] != 3)) or (not want_3 and array.ndim != 1):
-            problems.append(f"npz {name} has shape {array.shape}, expected {shape}")
+        if array.shape[1:] != declared.shape[1:]:
+            problems.append(f"npz {name} has shape {array.shape}, expected {declared.shape_text}")
             continue
         if counts.setdefault(symbol, len(array)) != len(array):
             problems.append(f"npz {name} has {len(array)} rows, other {symbol} arrays have {counts[symbol]}")

@@ -44,7 +44,7 @@ SHARD_PATTERN = "shard-{index:06d}.tar"
 MAX_MEMBER_BYTES = 1 << 30          # a member's bytes in the tar; an npz's arrays once inflated
 MAX_EXR_DECODED_BYTES = 2 << 30     # an EXR's pixels at 4 bytes a channel (what verify decodes)
 MAX_JSON_BYTES = 16 << 20           # an example's metadata is ~3 KB; json.loads costs ~10x its size
-MAX_NPZ_ARRAYS = 1024               # arrays in one npz (points.POINT_ARRAYS has 7)
+MAX_NPZ_ARRAYS = 1024               # arrays in one npz (point_arrays.POINT_ARRAYS has 7)
 # One read tarfile makes for a header's own data (PAX records, GNU long names): it reads as much
 # as the header says, in one allocation. A 250-byte key's PAX record is ~270 bytes.
 MAX_TAR_HEADER_BYTES = 1 << 20

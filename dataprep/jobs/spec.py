@@ -20,7 +20,7 @@ import numpy as np
 from dataprep.render.denoise import DENOISERS, QUALITIES, DenoiseSettings, check_request, check_resolution
 from dataprep.render.points import PointSettings
 from dataprep.format.schema import LAYERS, LOSSLESS_COMPRESSIONS, OPTIONAL_LAYERS
-from dataprep.render.shade import DEFAULT_SAMPLER, SAMPLERS, check_sampler
+from dataprep.render.samplers import DEFAULT_SAMPLER, SAMPLERS, check_sampler
 
 
 class JobError(ValueError):
@@ -51,7 +51,7 @@ class CameraSpec:
 class RenderSpec:
     spp: int = 64                    # samples per pixel of the shaded RGB (a full grid with multijitter)
     max_depth: int = 8               # path length limit of the path tracer
-    sampler: str = DEFAULT_SAMPLER   # "multijitter" (stratified) or "independent" (dataprep.render.shade)
+    sampler: str = DEFAULT_SAMPLER   # "multijitter" (stratified) or "independent" (dataprep.render.samplers)
     denoise: str = DenoiseSettings.denoise           # "oidn": Open Image Denoise on the RGB, guided by the maps
     denoise_quality: str = DenoiseSettings.quality   # OIDN filter quality: "high", "balanced" or "fast"
     keep_noisy: bool = DenoiseSettings.keep_noisy    # with denoise: also keep the raw RGB as the layer rgb_noisy

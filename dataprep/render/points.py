@@ -75,28 +75,6 @@ WINDING_RECHECK_ACCURACY = 4.0
 # itself (a GPU worker), not beside a CPU render that keeps the other core busy anyway.
 _QUERY_ORDER_SEED = 0x9E3779B9
 
-# The arrays of one example's point samples: (name, dtype, shape, meaning). Ns = surface count,
-# Nn = near count = len(sigmas_m) * near_per_sigma + uniform, ordered by kind (sigma 0 first,
-# uniform points last). All positions and normals are in the example's camera frame (OpenCV).
-POINT_ARRAYS: tuple[tuple[str, str, str, str], ...] = (
-    ("surface_xyz", "float32", "(Ns, 3)",
-     "points on the scan surface (area-weighted faces, uniform barycentrics), camera frame, metres; SDF = 0"),
-    ("surface_normal", "float32", "(Ns, 3)",
-     "unit outward shading normal there (interpolated vertex normals, as rendered), camera frame"),
-    ("surface_albedo", "float32", "(Ns, 3)",
-     "linear RGB albedo in [0, 1] there (bilinear texture at the interpolated UV, or vertex colours)"),
-    ("near_xyz", "float32", "(Nn, 3)",
-     "surface points plus isotropic Gaussian offsets (one batch per sigma), then points uniform in the "
-     "padded bounding box, camera frame, metres"),
-    ("near_inside", "uint8", "(Nn,)",
-     "1 where the point is inside the scan (generalised winding number > 0.5), else 0"),
-    ("near_albedo", "float32", "(Nn, 3)",
-     "linear RGB albedo in [0, 1] of the nearest point of the scan surface"),
-    ("near_kind", "uint8", "(Nn,)",
-     "how the point was made: k = index into sigmas_m for Gaussian offsets, len(sigmas_m) for uniform points"),
-)
-
-
 @dataclass
 class PointSettings:
     """How many points of each kind to draw for one example (render job spec ``[points]``)."""
@@ -352,7 +330,7 @@ class PointSampler:
 
     def finish(self, drawn: dict[str, np.ndarray], camera: Camera, winding: np.ndarray | None,
                nearest: tuple[np.ndarray, np.ndarray, np.ndarray] | None) -> dict[str, np.ndarray]:
-        """The example's arrays (see ``POINT_ARRAYS``) from ``draw``'s output and the two queries
+        """The example's arrays (``dataprep.format.point_arrays.POINT_ARRAYS``) from ``draw``'s output and the two queries
         of its near points (``winding_numbers``, ``nearest_surface``; None when there are no near
         points), in ``camera``'s frame. The queries may come from one call for many examples."""
         surface = self.surface
@@ -382,7 +360,7 @@ class PointSampler:
         }
 
     def sample(self, camera: Camera, settings: PointSettings, seed: int) -> dict[str, np.ndarray]:
-        """The point samples of one example (see ``POINT_ARRAYS``), in ``camera``'s frame."""
+        """The point samples of one example (``dataprep.format.point_arrays.POINT_ARRAYS``), in ``camera``'s frame."""
         drawn = self.draw(settings, seed)  # validates the settings
         near_xyz = drawn["near_xyz"]
         if not len(near_xyz):
@@ -392,7 +370,7 @@ class PointSampler:
 
 def sample_points(scan: Scan, camera: Camera, settings: PointSettings, seed: int, *,
                   normals: ShadingNormals | None = None) -> dict[str, np.ndarray]:
-    """The point samples of one example (see ``POINT_ARRAYS``), in ``camera``'s frame.
+    """The point samples of one example (``dataprep.format.point_arrays.POINT_ARRAYS``), in ``camera``'s frame.
 
     Deterministic in (scan, camera, settings, seed): all randomness comes from
     ``np.random.default_rng(seed)``. ``normals`` may pass in

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dataprep.render.cameras import Camera
+from dataprep.render.samplers import DEFAULT_SAMPLER, check_sampler
 from dataprep.inputs.hdri import Environment
 from dataprep.inputs.normals import ShadingNormals, shading_normals
 from dataprep.inputs.scan import Scan
@@ -96,7 +97,7 @@ class RenderScene:
     radius: float
     has_environment: bool
     environment_id: str | None = None
-    sampler: str = "independent"  # the shaded RGB's Mitsuba sampler (dataprep.render.shade.SAMPLERS)
+    sampler: str = "independent"  # the shaded RGB's Mitsuba sampler (dataprep.render.samplers)
     environment_rotation_deg: float = 0.0
     environment_scale: float = 1.0
 
@@ -158,13 +159,11 @@ def build_scene(scan: Scan, camera: Camera, environment: Environment | None = No
                 max_depth: int = 8, constant_radiance: float | None = None, sampler: str | None = None,
                 normals: ShadingNormals | None = None) -> RenderScene:
     """One scan, one camera model/resolution, and either an HDRI or a constant environment;
-    ``sampler`` is the shaded RGB's (dataprep.render.shade.SAMPLERS; default DEFAULT_SAMPLER);
+    ``sampler`` is the shaded RGB's (dataprep.render.samplers; default DEFAULT_SAMPLER);
     ``normals`` the scan's ``shading_normals`` when already computed (see ``build_mesh``)."""
-    from dataprep.render.shade import DEFAULT_SAMPLER, SAMPLERS
 
     sampler = sampler or DEFAULT_SAMPLER
-    if sampler not in SAMPLERS:
-        raise ValueError(f"sampler {sampler!r} is not one of {', '.join(SAMPLERS)}")
+    check_sampler(sampler)
     mi = mitsuba()
     import drjit as dr
 

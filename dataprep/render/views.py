@@ -20,7 +20,7 @@ from dataprep.format.preview import write_contact_sheet
 from dataprep.inputs.scan import Scan
 from dataprep.inputs.scans import load_scan, source_for_path
 from dataprep.render.scene import bounding_sphere, build_scene
-from dataprep.render.shade import DEFAULT_SAMPLER, check_sampler
+from dataprep.render.samplers import DEFAULT_SAMPLER, check_sampler
 from dataprep.render.timing import Timings
 
 
@@ -34,7 +34,7 @@ class ViewSettings:
     margin: float = 1.05             # bounding sphere radius x margin fills the narrower image side
     pitch_deg: float = 0.0           # camera elevation
     spp: int = 64                    # samples per pixel of the shaded RGB
-    sampler: str = DEFAULT_SAMPLER   # Mitsuba sampler of the shaded RGB (dataprep.render.shade.SAMPLERS)
+    sampler: str = DEFAULT_SAMPLER   # Mitsuba sampler of the shaded RGB (dataprep.render.samplers.SAMPLERS)
     seed: int = 0                    # base seed; view k uses seed + k
     max_faces: int | None = None     # decimate to this face budget (None: keep all faces)
     target_height: float | None = None  # metres; None keeps the scan's own (metric) height

@@ -1,0 +1,1 @@
+"""The bundled render jobs (TOML), installed as package data so that `dataprep demo` finds its job anywhere."""
