@@ -15,7 +15,6 @@ trees) are amortised over 1 / 4 / 16 / 64 views.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import statistics
 import tempfile

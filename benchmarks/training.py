@@ -43,7 +43,7 @@ def render_dataset(folder: Path, resolution: int) -> Path:
 
 def seconds_per_step(cfg, dataset: Path, out: Path, steps: int, device: str | None) -> dict:
     history = []
-    train(cfg, str(dataset / "shard-*.tar"), out, max_steps=steps, progress=False, device=device,
+    result = train(cfg, str(dataset / "shard-*.tar"), out, max_steps=steps, progress=False, device=device,
           on_step=history.append)
     batch = cfg.train.batch_size
     elapsed = [r["step"] * batch / r["examples_per_s"] for r in history]  # the trainer's clock at each step

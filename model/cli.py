@@ -84,17 +84,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.command == "eval":
-            from .evaluate import evaluate, markdown_table, write_report
+            from .evaluate import evaluate, markdown_table, strategy_timings, write_report
             from .sample import load_model
             model, cfg = load_model(args.checkpoint)
             report = evaluate(model, cfg, args.shards, num_samples=args.num_samples, steps=args.steps,
                               max_examples=args.max_examples, mesh_resolution=args.mesh_resolution, out=args.out)
             if args.strategies:
-                report["strategies"] = {}
-                for every in (1, 10, 25, 0):
-                    timed = evaluate(model, cfg, args.shards, num_samples=1, steps=args.steps, max_examples=1,
-                                     render_every=every, mesh_resolution=args.mesh_resolution)
-                    report["strategies"]["final only" if every == 0 else f"render every {every}"] = timed["summary"]
+                report["strategies"] = strategy_timings(model, cfg, args.shards, args.steps, args.mesh_resolution)
             write_report(report, args.out)
             print(markdown_table(report))
         elif args.command == "sample":
@@ -118,21 +114,20 @@ def main(argv: list[str] | None = None) -> int:
                 print(inspect(path))
         elif args.command == "train":
             from .config import load_config
-            from .train import train
+            from .train import NonFiniteLoss, train
             cfg = load_config(args.config)
-            result = train(cfg, args.shards, args.out, resume=args.resume, max_steps=args.max_steps,
-                           progress=not args.no_progress, device=args.device, skip_corrupt=args.skip_corrupt)
+            try:
+                result = train(cfg, args.shards, args.out, resume=args.resume, max_steps=args.max_steps,
+                               progress=not args.no_progress, device=args.device, skip_corrupt=args.skip_corrupt)
+            except NonFiniteLoss as error:
+                print(f"model: {error}", file=sys.stderr)
+                return 3
             last = result["last"] or {}
             print(json.dumps({"step": result["step"], "checkpoint": result["checkpoint"],
                               "last": {k: round(v, 5) for k, v in last.items() if isinstance(v, float)}}, indent=1))
     except (ExrError, ValueError, FileNotFoundError) as error:
         print(f"model: {error}", file=sys.stderr)
         return 2
-    except RuntimeError as error:
-        if type(error).__name__ != "NonFiniteLoss":
-            raise
-        print(f"model: {error}", file=sys.stderr)
-        return 3
     return 0
 
 

@@ -126,6 +126,17 @@ def evaluate(model, cfg, shards, *, num_samples: int, steps: int, max_examples: 
             "summary": _summary(per_example), "lpips": f"not computed: {lpips_reason}" if lpips_reason else "computed"}
 
 
+def strategy_timings(model, cfg, shards, steps: int, mesh_resolution: int = DEFAULT_MESH_RESOLUTION) -> dict:
+    """The paper's Table 1 strategies on one example, one sample each: render every 1, 10, 25
+    steps and final only -> strategy -> that run's summary (seconds and metrics)."""
+    out = {}
+    for every in (1, 10, 25, 0):
+        timed = evaluate(model, cfg, shards, num_samples=1, steps=steps, max_examples=1, render_every=every,
+                         mesh_resolution=mesh_resolution)
+        out["final only" if every == 0 else f"render every {every}"] = timed["summary"]
+    return out
+
+
 def _summary(per_example: dict) -> dict:
     """Per metric: best-of-N per example averaged over examples, and mean ± std over all samples."""
     out = {}

@@ -29,7 +29,7 @@ from .meshing import export_mesh, extract_mesh, person_bounds
 from .normalise import (ALBEDO, DEPTHS, NORMALS, SLICES, X0_CHANNELS, denormalise_x0, normalise_x0, reference_depth, tone_map,
                         srgb_encode, x0_half_range)
 from .samplers import ddim_sample, guided, initial_noise
-from .train import load_checkpoint
+from .checkpoint import load_checkpoint
 
 
 @dataclass

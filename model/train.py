@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from pathlib import Path
 from typing import Callable
@@ -25,10 +24,8 @@ from .data import expand_shards, make_loader
 from .diffhuman import DiffHuman
 from .diffusion import Diffusion
 from .ema import EMA
+from .checkpoint import CHECKPOINT, load_checkpoint, save_checkpoint
 from .losses import Objective, weighted_total
-
-CHECKPOINT = "checkpoint.pt"
-
 
 class NonFiniteLoss(RuntimeError):
     pass
@@ -45,24 +42,6 @@ def lr_at(step: int, cfg: Config) -> float:
         return tc.lr * (step + 1) / tc.warmup_steps
     progress = min(1.0, (step - tc.warmup_steps) / max(1, tc.max_steps - tc.warmup_steps))
     return tc.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress)))
-
-
-def save_checkpoint(path: Path, model, ema: EMA, optimizer, step: int, cfg: Config) -> None:
-    """Atomic: written to a temporary file, then renamed. Loads with torch.load(weights_only=True)."""
-    _, keys, position, *_ = np.random.get_state()
-    # The data position is the step itself: the stream of epoch e is a function of (seed, e) and
-    # each step's draws of (seed, rank, step), so nothing else is needed to continue exactly.
-    state = {"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
-             "step": torch.tensor(step), "config": json.dumps(cfg.to_dict(), sort_keys=True),
-             "rng_torch": torch.get_rng_state(), "rng_numpy_keys": torch.from_numpy(keys.astype(np.int64)),
-             "rng_numpy_pos": torch.tensor(int(position))}
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: Path) -> dict:
-    return torch.load(path, map_location="cpu", weights_only=True)
 
 
 def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: int | None = None,

@@ -82,7 +82,8 @@ def test_a_first_wave_checkpoint_config_is_refused_with_the_reason(tmp_path):
     with pytest.raises(ConfigError, match=rf"{path}: the stored config lacks config.observations"):
         load_model(path)
     # And `model train --resume` on that run folder (before any data is read).
-    from model.train import CHECKPOINT, train
+    from model.checkpoint import CHECKPOINT
+    from model.train import train
     state = {"model": model.state_dict(), "ema": {}, "optimizer": {}, "step": torch.tensor(5),
              "config": json.dumps(old), "rng_torch": torch.get_rng_state(),
              "rng_numpy_keys": torch.zeros(624, dtype=torch.int64), "rng_numpy_pos": torch.tensor(0)}

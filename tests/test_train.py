@@ -15,7 +15,8 @@ import torch
 from conftest import synth_person_shards
 from model.config import load_config
 from model.losses import TERMS
-from model.train import CHECKPOINT, NonFiniteLoss, train
+from model.checkpoint import CHECKPOINT
+from model.train import NonFiniteLoss, train
 
 ROOT = Path(__file__).resolve().parents[1]
 JOB = {"seed": 3, "image": {"resolution": 64}, "camera": {"views_per_scan": 8, "pitch_jitter_deg": 5.0},

@@ -30,7 +30,6 @@ import collections
 import ctypes
 import multiprocessing
 import multiprocessing.connection
-import os
 import resource
 import signal
 import traceback
