@@ -36,7 +36,8 @@ def inspect(path: Path) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """Every `model` subcommand and its options (docs/cli.md is checked against it)."""
     parser = argparse.ArgumentParser(prog="model", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
     p = commands.add_parser("inspect", help="summarise example EXRs as the model's reader sees them")
@@ -80,8 +81,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--strategies", action="store_true",
                    help="also time render every 1, 10, 25 steps and final only (the paper's Table 1)")
     p.add_argument("--out", type=Path, required=True, help="metrics.json, metrics.md and per-example samples")
+    return parser
 
-    args = parser.parse_args(argv)
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         if args.command == "eval":
             from .evaluate import evaluate, markdown_table, strategy_timings, write_report

@@ -20,14 +20,19 @@ def _demo(args) -> int:
     return 0 if ok else 1
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser():
+    """dataprep's parser with `demo` added (docs/cli.md is checked against it)."""
     parser, commands = dataprep_cli.build_parser()
     p = commands.add_parser("demo", help="synth -> render -> verify -> preview -> train on the bundled synthetic data")
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     p.add_argument("--job", type=Path, default=None, help="TOML job spec (default: render_jobs/train_tiny.toml)")
     p.add_argument("--train-steps", type=int, default=50,
                    help="steps of `model train --config tiny` (then 3 samples of one example); 0 skips both")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     if args.command == "demo" and args.job is None:
         from pipeline.demo import DEMO_JOB
         args.job = DEMO_JOB

@@ -33,7 +33,7 @@ FLOORS = (
 
 def group_of(module: str) -> tuple[int, str]:
     """(floor, group) of a module: the longest group prefix it falls under."""
-    matches = [(len(group), floor, group) for floor, groups in enumerate(FLOORS) for group in groups
+    matches = [(len(group), floor, group) for floor, groups in enumerate(FLOORS, 1) for group in groups
                if module == group or module.startswith(group + ".")]
     if not matches:
         raise SystemExit(f"check_imports: {module} is on no floor; add its group to FLOORS")

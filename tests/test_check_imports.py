@@ -22,14 +22,14 @@ def test_a_circle_and_an_upward_import_are_counted_once_each():
               ("dataprep.render.points", "dataprep.format.schema"))                        # fine
     assert check.circles(g) == [["model.diffhuman", "model.losses"]]
     assert check.against_the_floors(g) == [
-        "dataprep.checks.verify (floor 1) imports dataprep.render.points (floor 2): upward"]
+        "dataprep.checks.verify (floor 2) imports dataprep.render.points (floor 3): upward"]
 
 
 def test_groups_on_one_floor_may_not_import_each_other_but_a_group_may_import_itself():
     g = graph(("model.data", "dataprep.inputs.scans"), ("dataprep.inputs.scans", "dataprep.inputs.scan"),
               ("dataprep.cli", "dataprep.render.cameras"))
     assert check.against_the_floors(g) == [
-        "model.data imports dataprep.inputs.scans: model and dataprep.inputs share floor 1"]
+        "model.data imports dataprep.inputs.scans: model and dataprep.inputs share floor 2"]
     assert check.circles(g) == []
 
 
