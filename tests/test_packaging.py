@@ -3,6 +3,7 @@ folder of its own, then `dataprep demo` and `model train` run from another direc
 bundled job found as package data."""
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,9 +15,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.mark.slow
 def test_the_installed_wheel_runs_the_demo_and_trains_from_elsewhere(tmp_path):
-    wheels, site, work = tmp_path / "wheels", tmp_path / "site", tmp_path / "elsewhere"
+    source, wheels, site, work = (tmp_path / name for name in ("source", "wheels", "site", "elsewhere"))
+    # A copy of the project: building a wheel writes build/ and *.egg-info beside the sources.
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(".git", ".venv*", "out", "build", "*.egg-info",
+                                                                 "__pycache__", ".pytest_cache"))
     pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
-    subprocess.run([*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", str(wheels), str(ROOT)],
+    subprocess.run([*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", str(wheels), str(source)],
                    check=True, cwd=tmp_path)
     wheel = next(wheels.glob("diffhuman_toolkit-*.whl"))
     subprocess.run([*pip, "install", "--no-deps", "--target", str(site), str(wheel)], check=True, cwd=tmp_path)
