@@ -62,13 +62,9 @@ def shard_name(index: int) -> str:
     return SHARD_PATTERN.format(index=index)
 
 
-# Point arrays written uncompressed (ZIP_STORED) in the .npz: float32 positions and unit normals,
-# whose mantissas are close to random, so deflate saved only 5-7% of their bytes and took two thirds
-# of the encoding time. Measured on paper_512's points (benchmarks/points_diet.py, 2 cores): all
-# deflated 32 / 29 ms and 693 / 702 kB per example (CesiumMan / synthetic person); these stored
-# and the rest (albedo, labels, kinds: 3-400x smaller deflated) deflated 10 ms and 747 / 747 kB
-# (+8% / +6%), and np.load decodes it in 2.4 ms instead of 6; everything stored 0.9 ms and
-# 1,071 kB (+53%). np.load reads either kind of member.
+# Point arrays written uncompressed (ZIP_STORED) in the .npz: float32 positions and unit normals
+# have near-random mantissas, so deflate saves little of them at most of the encoding's cost; the
+# other arrays deflate well (docs/performance.md, "Render: the points stage"). np.load reads either kind of member.
 NPZ_STORED = frozenset({"surface_xyz", "surface_normal", "near_xyz"})
 
 

@@ -228,7 +228,7 @@ def _changed(path: Path, recorded) -> str | None:
     """Why the file at `path` is not the recorded one (None: it is)."""
     if not path.is_file():
         return "removed"
-    if isinstance(recorded, str):                      # records before 2026-12-15: sha256 only
+    if isinstance(recorded, str):                      # an older record: the sha256 alone
         recorded = {"sha256": recorded}
     size, mtime = _stat(path)
     if recorded.get("size") == size and recorded.get("mtime_ns") == mtime:

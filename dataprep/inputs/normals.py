@@ -16,7 +16,7 @@ the point sampler interpolates the same normals over the same faces, so point no
 rendered ones.
 
 Computed in numpy with sequential accumulation (np.bincount), not by Mitsuba, whose parallel
-accumulation is not bit-identical from run to run (DESIGN.md), so renders are reproducible.
+accumulation is not bit-identical from run to run (docs/format.md, "Normals"), so renders are reproducible.
 """
 from __future__ import annotations
 

@@ -5,8 +5,7 @@ worker count, the order of execution, the time or a restart.
 The job's global example order: scans sorted by id, each scan's views in order; example number g
 (from 0) in that order is view g mod V of scan g // V. ``hdri = "cycle"`` gives example g the HDRI
 number g mod M (HDRIs sorted by id), so every usable HDRI is drawn floor(E / M) or ceil(E / M)
-times. (Until 2026-12-15 it used the view index, so with 8 views and 500 HDRIs every scan saw
-HDRIs 0-7; a plan made by that rule has another fingerprint and its output folder is refused.)
+times (the view index would give every scan the same few HDRIs: docs/jobs.md, "Per-example values").
 """
 from __future__ import annotations
 

@@ -109,9 +109,9 @@ class JobSpec:
         """Bytes one worker holds for this job's shards beyond what its scans cost: the examples of
         a shard are kept encoded until the shard is written, and a few more are being rendered
         (float32 layers) and sampled. Encoded sizes are taken as a quarter of the uncompressed EXR
-        and 24 bytes per point (paper_512 measured: 1.7 MB per example, 15% of its uncompressed
-        EXR, and ~20 bytes per point), so a job is refused only when it cannot fit; a shard that
-        still outgrows its worker fails scan by scan under the worker's memory limit."""
+        and 24 bytes per point, above what paper_512's examples take (docs/performance.md,
+        "Decoding within a memory budget"), so a job is refused only when it cannot fit; a shard
+        that still outgrows its worker fails scan by scan under the worker's memory limit."""
         pixels = self.image.resolution ** 2
         layers = LAYERS + OPTIONAL_LAYERS
         stored = pixels * sum(len(l.channels) * np.dtype(l.dtype).itemsize for l in layers) // 4
@@ -121,14 +121,10 @@ class JobSpec:
         return per_shard * (stored + 24 * points) + 4 * (rendering + 200 * points)
 
     def fingerprint(self) -> str:
-        """sha256 of the canonical JSON of every field (defaults included), except the keys added
-        after datasets existed (ADDED_LATER) while they hold their defaults: such a job renders
-        the same images and maps today as before the keys existed (its metadata only gains
-        ``render.denoise: null``), so its datasets keep their fingerprint and still resume. Its
-        point arrays are equal too, except that an inside label whose winding number lies near
-        0.5 (near a hole) is now decided at a finer accuracy (``points.WINDING_RECHECK_*``), and
-        the npz stores some members uncompressed (``shards.NPZ_STORED``; np.load reads either):
-        shards written before and after mix safely in one dataset."""
+        """sha256 of the canonical JSON of every field (defaults included), except the keys of
+        ADDED_LATER while they hold their defaults: a job that leaves them alone renders what a job
+        written before they existed renders, so its datasets keep their fingerprint and resume
+        (docs/jobs.md, "Determinism")."""
         fields = self.to_dict()
         for (section, key), default in ADDED_LATER.items():
             if fields[section][key] == default:

@@ -1,7 +1,7 @@
 """Pixel-aligned geometry maps from our own rays through pixel centres.
 
 Not from Mitsuba's ``aov`` integrator: its depth is the ray distance offset by the near clip and
-its samples are averaged across silhouettes (DESIGN.md). One ray per pixel centre gives exact,
+its samples are averaged across silhouettes (docs/format.md, "Geometry maps are exact surface samples"). One ray per pixel centre gives exact,
 unfiltered surface samples, so a silhouette pixel is either fully surface or fully background.
 
 Back maps come from the inverted z-buffer: for each pixel, a reversed ray on the same line,
@@ -115,8 +115,9 @@ def _trace(rs: RenderScene, camera: Camera, lanes: tuple[np.ndarray, np.ndarray,
     channels = [dr.select(valid, c, 0.0) for c in channels]
     from_behind = valid & (dr.dot(si.n, ray.d) > 0)   # geometric normal along the ray
     dr.eval(valid, from_behind, *channels)
-    # Channel-major: each channel is one contiguous copy. Interleaving them into (L, 7) cost as
-    # much as the kernel (12 of 24 ms for 512x512), each column write touching every cache line.
+    # Channel-major: each channel is one contiguous copy. Interleaving them into (L, 7) would touch
+    # every cache line for each column (as slow as the kernel itself: docs/performance.md,
+    # "What was optimised, and by how much").
     values = np.empty((CHANNELS, len(valid)), np.float64)
     for k, channel in enumerate(channels):
         values[k] = np.asarray(channel)

@@ -52,27 +52,20 @@ from dataprep.inputs.scan import Scan
 
 # Inside labels: libigl's fast winding number (Barnes-Hut) uses a face cluster's far-field expansion
 # when the query is farther than accuracy_scale x the cluster's radius, so a SMALLER scale is
-# faster and less exact (libigl's default is 2). Measured on paper_512's near points (CesiumMan /
-# synthetic person, 2 cores, benchmarks/points_diet.py): 1.5 takes 20 / 43 ms per example where 2
-# took 34 / 77, with a largest error against libigl's exact igl.winding_number (off the surface)
-# of 0.019 / 0.057 (2: 0.006 / 0.010; 1.0: 0.23 / 0.42, too close to the 0.5 threshold to keep).
+# faster and less exact (libigl's default is 2). 1.5 is fast with an error well below the 0.5
+# threshold; points whose coarse w lies within WINDING_RECHECK_BAND of 0.5 are evaluated again at
+# WINDING_RECHECK_ACCURACY, so a label differs from the exact one only where the coarse error
+# exceeds the band or the exact w is within ~5e-4 of 0.5 (errors, timings and the holed-scan check:
+# docs/performance.md, "Render: the points stage").
 WINDING_ACCURACY = 1.5
-# Points whose coarse w lies within this band of 0.5 are evaluated again at
-# WINDING_RECHECK_ACCURACY (largest error 2e-4 / 5e-4; 119 / 331 ms per example if used for all
-# points). A label can then differ from the exact one only where the coarse error exceeds the band
-# (4x the largest measured) or the exact w is within ~5e-4 of 0.5: tighter than libigl's default
-# alone (~0.01). On the bundled scans (w near 0 or 1 everywhere) no point falls in the band and
-# the labels are bit-identical to the default's; with 4 holes cut into them, 53 / 31 points per
-# example do, and 0 labels differ from exact (accuracy 1.5 alone: 1 / 1, near the holes).
 WINDING_RECHECK_BAND = 0.25
 WINDING_RECHECK_ACCURACY = 4.0
 # libigl splits a query set into one contiguous slice per thread. Our near points come ordered by
 # kind (close Gaussian offsets, wide ones, then uniform points far from the surface), which cost
-# the two queries very differently, so one thread finished long before the other. A fixed
+# the two queries very differently, so one thread would finish long before the other. A fixed
 # shuffle of the query order (results put back in place: each query is independent, so the values
-# are bit-identical) balances the slices: winding + nearest 53 -> 41 / 91 -> 81 ms per example on
-# 2 idle cores, the same CPU time (+-5%). It gains where the finishing thread has the cores to
-# itself (a GPU worker), not beside a CPU render that keeps the other core busy anyway.
+# are bit-identical) balances the slices; it gains where the finishing thread has the cores to
+# itself (docs/performance.md, "Render: the points stage").
 _QUERY_ORDER_SEED = 0x9E3779B9
 
 @dataclass
@@ -133,7 +126,7 @@ def texture_lookup(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     texture = np.asarray(texture)
     h, w = texture.shape[:2]
     # One flat gather per corner (row * W + column) instead of a 2-D fancy index: the same texels,
-    # 5.9 -> 2.3 ms per 16,384 lookups on CesiumMan's 1024x1024 texture (benchmarks/points_diet.py).
+    # faster (docs/performance.md, "Render: the points stage").
     texels = texture.reshape(h * w, *texture.shape[2:])
     uv = np.asarray(uv, np.float64)
     x = uv[:, 0] * w - 0.5

@@ -2,7 +2,8 @@
 
 Kernel compilation is the expensive part of a first render, so a :class:`RenderScene` is built
 once per scan (and film resolution); each view only moves the camera and the environment through
-``mi.traverse(...)`` + ``update()``, which keeps the compiled kernels (see ../shared/DESIGN.md).
+``mi.traverse(...)`` + ``update()``, which keeps the compiled kernels (docs/performance.md,
+"Render: scaling": per-scan costs amortise over the views).
 """
 from __future__ import annotations
 
