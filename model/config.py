@@ -7,10 +7,11 @@
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from dataprep.format.toml_tables import TableError, fill, read_toml
 
 
 # Marching-cubes grid of the final mesh of `model sample` / `model eval` (coarse-to-fine from 32^3,
@@ -156,29 +157,13 @@ class ConfigError(ValueError):
     pass
 
 
-def _override(cls, base, values: dict, where: str):
-    hints = typing.get_type_hints(cls)
-    changes = {}
-    for key, value in values.items():
-        if key not in hints:
-            raise ConfigError(f"{where}: unknown key {key!r} (known: {', '.join(hints)})")
-        kind = hints[key]
-        if dataclasses.is_dataclass(kind):
-            if not isinstance(value, dict):
-                raise ConfigError(f"{where}.{key}: expected a table")
-            changes[key] = _override(kind, getattr(base, key), value, f"{where}.{key}")
-            continue
-        origin = typing.get_origin(kind)
-        if origin is tuple:
-            if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
-                raise ConfigError(f"{where}.{key}: expected a list of integers, got {value!r}")
-            value = tuple(value)
-        elif kind is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        elif not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
-            raise ConfigError(f"{where}.{key}: expected {kind.__name__}, got {value!r}")
-        changes[key] = value
-    return dataclasses.replace(base, **changes)
+def _override(base: Config, data: dict, where: str) -> Config:
+    """``base`` with the tables of ``data`` replaced, by the loader render jobs use
+    (dataprep.format.toml_tables: the same types and refusals); keys are written ``where.section.key``."""
+    try:
+        return fill(Config, data, base)
+    except TableError as error:
+        raise ConfigError(f"{'.'.join((where, *error.key))}: {error.reason}") from error
 
 
 def _check(cfg: Config, where: str) -> Config:
@@ -225,12 +210,12 @@ def config_from_dict(data: dict, where: str = "<config>") -> Config:
                 if "config.observations" in missing else "")
         raise ConfigError(f"{where}: the stored config lacks {', '.join(missing[:6])}"
                           f"{' and more' if len(missing) > 6 else ''}{hint}")
-    return _check(_override(Config, Config(), data, where), where)
+    return _check(_override(Config(), data, where), where)
 
 
 def apply_overrides(base: Config, data: dict, where: str = "<config>") -> Config:
     """``base`` with the fields of a nested dict (a TOML file's tables) replaced, checked."""
-    return _check(_override(Config, base, data, where), where)
+    return _check(_override(base, data, where), where)
 
 
 def load_config(name_or_path: str) -> Config:
@@ -239,11 +224,10 @@ def load_config(name_or_path: str) -> Config:
         return PRESETS[name_or_path]()
     path = Path(name_or_path)
     try:
-        data = tomllib.loads(path.read_text())
-    except OSError as error:
-        raise ConfigError(f"{path}: cannot read ({error.strerror}); presets are {', '.join(PRESETS)}") from error
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: not valid TOML ({error})") from error
+        data = read_toml(path)
+    except TableError as error:
+        hint = f"; presets are {', '.join(PRESETS)}" if error.reason.startswith("cannot read") else ""
+        raise ConfigError(f"{path}: {error.reason}{hint}") from error
     preset = data.pop("preset", "tiny")
     if preset not in PRESETS:
         raise ConfigError(f"{path}: preset {preset!r} is not one of {', '.join(PRESETS)}")

@@ -26,10 +26,12 @@ def test_toml_overrides_any_field_on_a_preset(tmp_path):
 
 
 @pytest.mark.parametrize("text, match", [
-    ("[train]\nlrr = 1\n", r"bad.toml.train: unknown key 'lrr'"),
-    ("[train]\nmax_steps = \"ten\"\n", r"bad.toml.train.max_steps: expected int"),
+    ("[train]\nlrr = 1\n", r"bad.toml.train.lrr: unknown key \(known: .*batch_size"),
+    ("[train]\nmax_steps = \"ten\"\n", r"bad.toml.train.max_steps: expected an integer, got 'ten'"),
+    ("[train]\nlr = nan\n", r"bad.toml.train.lr: must be a finite number, got nan"),
     ("preset = \"huge\"\n", r"preset 'huge'"),
-    ("[network]\ng_channels = 3\n", r"g_channels: expected a list"),
+    ("[network]\ng_channels = [8, \"wide\"]\n", r"bad.toml.network.g_channels: expected an integer, got 'wide'"),
+    ("network = 3\n", r"bad.toml.network: expected a table"),
     ("[train\n", r"not valid TOML"),
 ])
 def test_bad_configs_name_the_key(tmp_path, text, match):
@@ -101,3 +103,20 @@ def test_low_t_settings_out_of_range_are_refused_with_the_key(key, value, messag
     from model.config import ConfigError, apply_overrides, tiny
     with pytest.raises(ConfigError, match=message):
         apply_overrides(tiny(), {"diffusion": {key: value}}, "run.toml")
+
+
+def test_configs_and_jobs_are_read_by_one_loader_with_the_same_refusals(tmp_path):
+    """model configs and render jobs both go through dataprep.format.toml_tables: a value of the
+    wrong type gets the same reason, only the key is written each file's way."""
+    from dataprep.jobs.spec import JobError, load_job
+    (tmp_path / "job.toml").write_text('[image]\nresolution = "256"\n')
+    (tmp_path / "cfg.toml").write_text('[network]\nresolution = "256"\n')
+    with pytest.raises(JobError) as job_error:
+        load_job(tmp_path / "job.toml")
+    with pytest.raises(ConfigError) as config_error:
+        load_config(str(tmp_path / "cfg.toml"))
+    assert str(job_error.value).endswith("[image] resolution: expected an integer, got '256'")
+    assert str(config_error.value).endswith("cfg.toml.network.resolution: expected an integer, got '256'")
+    # One value for a list of any length means [x], as the job's sigmas_m
+    (tmp_path / "one.toml").write_text("[network]\ng_channels = 8\n")
+    assert load_config(str(tmp_path / "one.toml")).network.g_channels == (8,)

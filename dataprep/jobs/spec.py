@@ -9,9 +9,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
-import tomllib
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,6 +17,7 @@ import numpy as np
 from dataprep.render.denoise import DENOISERS, QUALITIES, DenoiseSettings, check_request, check_resolution
 from dataprep.render.points import PointSettings
 from dataprep.format.schema import LAYERS, LOSSLESS_COMPRESSIONS, OPTIONAL_LAYERS
+from dataprep.format.toml_tables import TableError, fill, read_toml
 from dataprep.render.samplers import DEFAULT_SAMPLER, SAMPLERS, check_sampler
 
 
@@ -157,84 +155,35 @@ NON_NEGATIVE = {("camera", "yaw_span_deg"), ("camera", "yaw_jitter_deg"), ("came
                 ("lighting", "ev_jitter"), ("scans", "max_faces"), ("scans", "target_height_m")}
 
 
-def _convert(path, key: str, kind, value):
-    """One TOML value -> the field's type, or JobError."""
-    if kind is bool:
-        if not isinstance(value, bool):
-            raise JobError(path, key, f"expected true or false, got {value!r}")
-        return value
-    if kind is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise JobError(path, key, f"expected an integer, got {value!r}")
-        return value
-    if kind is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise JobError(path, key, f"expected a number, got {value!r}")
-        if not math.isfinite(value):
-            raise JobError(path, key, f"must be a finite number, got {value!r}")
-        return float(value)
-    if kind is str:
-        if not isinstance(value, str):
-            raise JobError(path, key, f"expected a string, got {value!r}")
-        return value
-    origin, args = typing.get_origin(kind), typing.get_args(kind)
-    if origin is tuple:
-        items = list(value) if isinstance(value, (list, tuple)) else [value]
-        if args[-1] is Ellipsis:
-            converted = tuple(_convert(path, key, args[0], v) for v in items)
-            if not converted:
-                raise JobError(path, key, "expected at least one value")
-            return converted
-        if len(items) == 1 and len(args) == 2:  # a single number stands for [x, x]
-            items = items * 2
-        if len(items) != len(args):
-            raise JobError(path, key, f"expected {len(args)} values, got {value!r}")
-        return tuple(_convert(path, key, a, v) for a, v in zip(args, items))
-    raise TypeError(f"unsupported field type {kind!r}")
+def _where(error: TableError) -> str:
+    """A key as job errors write it: `[section] key`, `[section]`, a top-level key, or `file`."""
+    if not error.key:
+        return "file"
+    if error.is_table:
+        return f"[{'.'.join(error.key)}]"
+    return error.key[0] if len(error.key) == 1 else f"[{error.key[0]}] {'.'.join(error.key[1:])}"
 
 
-def _section(path, name: str, cls, values: dict):
-    if not isinstance(values, dict):
-        raise JobError(path, f"[{name}]", "expected a table")
-    hints = typing.get_type_hints(cls)
-    known = {f.name for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for key, value in values.items():
-        where = f"[{name}] {key}"
-        if key not in known:
-            raise JobError(path, where, f"unknown key (known: {', '.join(sorted(known))})")
-        converted = _convert(path, where, hints[key], value)
-        choices = CHOICES.get((name, key))
-        if choices and converted not in choices:
-            raise JobError(path, where, f"{converted!r} is not one of {', '.join(choices)}")
-        numbers = converted if isinstance(converted, tuple) else (converted,)
-        if (name, key) in POSITIVE and any(v <= 0 for v in numbers):
-            raise JobError(path, where, f"must be positive, got {value!r}")
-        if (name, key) in NON_NEGATIVE and any(v < 0 for v in numbers):
-            raise JobError(path, where, f"must not be negative, got {value!r}")
-        if (name, key) in UPPER and any(v > UPPER[name, key] for v in numbers):
-            raise JobError(path, where, f"must be at most {UPPER[name, key]:,}, got {value!r}")
-        kwargs[key] = converted
-    try:
-        spec = cls(**kwargs)
-        if hasattr(spec, "validate"):
-            spec.validate()
-    except ValueError as error:
-        raise JobError(path, f"[{name}]", str(error)) from error
-    return spec
+def _check_range(key: tuple[str, ...], converted, value) -> None:
+    if len(key) != 2:
+        return
+    choices = CHOICES.get(key)
+    if choices and converted not in choices:
+        raise TableError(key, f"{converted!r} is not one of {', '.join(choices)}")
+    numbers = converted if isinstance(converted, tuple) else (converted,)
+    if key in POSITIVE and any(v <= 0 for v in numbers):
+        raise TableError(key, f"must be positive, got {value!r}")
+    if key in NON_NEGATIVE and any(v < 0 for v in numbers):
+        raise TableError(key, f"must not be negative, got {value!r}")
+    if key in UPPER and any(v > UPPER[key] for v in numbers):
+        raise TableError(key, f"must be at most {UPPER[key]:,}, got {value!r}")
 
 
 def parse_job(data: dict, path: Path | str = "<job>") -> JobSpec:
-    hints = typing.get_type_hints(JobSpec)
-    kwargs = {}
-    for key, value in data.items():
-        if key not in hints:
-            raise JobError(path, key, f"unknown section or key (known: {', '.join(hints)})")
-        if dataclasses.is_dataclass(hints[key]):
-            kwargs[key] = _section(path, key, hints[key], value)
-        else:
-            kwargs[key] = _convert(path, key, hints[key], value)
-    job = JobSpec(**kwargs)
+    try:
+        job = fill(JobSpec, data, check=_check_range)
+    except TableError as error:
+        raise JobError(path, _where(error), error.reason) from error
     low, high = job.camera.fov_deg
     if not 0 < low <= high < 180:
         raise JobError(path, "[camera] fov_deg", f"needs 0 < min <= max < 180, got {list(job.camera.fov_deg)}")
@@ -248,11 +197,8 @@ def parse_job(data: dict, path: Path | str = "<job>") -> JobSpec:
 
 
 def load_job(path: Path) -> JobSpec:
-    path = Path(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as error:
-        raise JobError(path, "file", f"cannot read ({error.strerror})") from error
-    except tomllib.TOMLDecodeError as error:
-        raise JobError(path, "file", f"not valid TOML ({error})") from error
+        data = read_toml(path)
+    except TableError as error:
+        raise JobError(path, "file", error.reason) from error
     return parse_job(data, path)
