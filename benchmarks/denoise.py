@@ -51,7 +51,8 @@ from dataprep.render.scene import bounding_sphere, build_scene  # noqa: E402
 from dataprep.render.shade import shade  # noqa: E402
 from dataprep.synth.procedural import write_synth_person  # noqa: E402
 from dataprep.variant import mitsuba  # noqa: E402
-from dataprep.render.views import ViewSettings, camera_for, prepare_scan  # noqa: E402
+from dataprep.inputs.prepare import prepare_scan  # noqa: E402
+from dataprep.render.views import ViewSettings, camera_for  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ROOT.parent / "shared" / "assets"

@@ -37,7 +37,8 @@ from dataprep.render.scene import bounding_sphere, build_scene
 from dataprep.render.shade import shade
 from dataprep.render.timing import Timings
 from dataprep.variant import mitsuba
-from dataprep.render.views import ViewSettings, camera_for, prepare_scan
+from dataprep.inputs.prepare import prepare_scan
+from dataprep.render.views import ViewSettings, camera_for
 
 ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ROOT.parent / "shared" / "assets"

@@ -34,7 +34,7 @@ from dataprep.render.points import PointSampler
 from dataprep.render.scene import bounding_sphere, build_scene
 from dataprep.synth.procedural import write_synth_person
 from dataprep.render.timing import Timings
-from dataprep.render.views import prepare_scan
+from dataprep.inputs.prepare import prepare_scan
 from dataprep.jobs.worker import _encode
 
 from render_stages import ASSETS, ROOT, stage_breakdown  # this folder is on sys.path when run as a script

@@ -20,7 +20,8 @@ from dataprep.inputs.hdri import load_environment
 from dataprep.render.scene import bounding_sphere, build_scene
 from dataprep.render.timing import Timings
 from dataprep.variant import mitsuba
-from dataprep.render.views import ViewSettings, camera_for, prepare_scan
+from dataprep.inputs.prepare import prepare_scan
+from dataprep.render.views import ViewSettings, camera_for
 
 ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"
 

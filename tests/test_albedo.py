@@ -10,7 +10,7 @@ from dataprep.render.cameras import look_at, orbit_pose, perspective
 from dataprep.render.observe import observe
 from dataprep.inputs.scans import load_scan_path
 from dataprep.render.scene import bounding_sphere, build_scene
-from dataprep.render.views import prepare_scan
+from dataprep.inputs.prepare import prepare_scan
 
 
 def srgb_decode(byte):

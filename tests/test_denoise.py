@@ -17,7 +17,8 @@ from dataprep.render.scene import bounding_sphere, build_scene
 from dataprep.render.shade import shade
 from dataprep.synth.procedural import write_synth_hdri, write_synth_person
 from dataprep.checks.verify import check_layers
-from dataprep.render.views import ViewSettings, camera_for, prepare_scan, render_views
+from dataprep.inputs.prepare import prepare_scan
+from dataprep.render.views import ViewSettings, camera_for, render_views
 
 RESOLUTION = 96
 # pyoidn has wheels for x86-64 only (pyproject.toml): elsewhere the tests that run OIDN skip, and

@@ -5,7 +5,7 @@ from dataprep.render.cameras import framed_camera
 from dataprep.render.observe import observe
 from dataprep.render.scene import bounding_sphere, build_scene
 from dataprep.synth.procedural import BACK_MODES_SRGB8, write_ambiguous_scans
-from dataprep.render.views import prepare_scan
+from dataprep.inputs.prepare import prepare_scan
 
 
 def srgb_decode(byte):

@@ -18,9 +18,8 @@ from pathlib import Path
 
 from dataprep.format import shards
 from dataprep.render.cameras import framed_camera
-from dataprep.inputs.canonical import canonicalise
-from dataprep.inputs.clean import WARNING, clean_scan
-from dataprep.render.example import Lighting, render_example
+from dataprep.inputs.clean import WARNING
+from dataprep.render.example import Lighting, Provenance, relative_path, render_example
 from dataprep.format.exr import encode_example, exr_threads
 from dataprep.inputs.hdri import Environment, load_environment
 from dataprep.inputs.inventory import file_record, scan_file_records
@@ -29,7 +28,8 @@ from dataprep.inputs.normals import shading_normals
 from dataprep.jobs.plan import ExampleTask, ShardTask
 from dataprep.render.points import PointSampler
 from dataprep.inputs.scan import ScanError
-from dataprep.inputs.scans import ScanSource, load_scan
+from dataprep.inputs.prepare import prepare_scan
+from dataprep.inputs.scans import ScanSource
 from dataprep.render.scene import bounding_sphere, build_scene
 from dataprep.render.timing import Timings
 from dataprep.variant import render_threads
@@ -123,13 +123,6 @@ def _camera(job: JobSpec, centre, radius: float, task: ExampleTask):
                          margin=job.camera.margin)
 
 
-def _relative(path, root) -> str:
-    try:
-        return str(Path(path).resolve().relative_to(Path(root).resolve()))
-    except ValueError:
-        return str(path)
-
-
 # Examples rendered but not yet sampled and encoded: each holds its layers (~20 MB at 512x512),
 # so this bounds the memory the overlap costs while keeping the finishing thread busy.
 MAX_UNFINISHED = 2
@@ -193,7 +186,7 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
                 if progress is not None:
                     progress(scan_id, None, estimate)
                 scan = timings.measure("load", _prepare, job, source)
-                warnings += [{"scan_id": scan_id, "path": _relative(scan.source, scans_root), "warning": note}
+                warnings += [{"scan_id": scan_id, "path": relative_path(scan.source, scans_root), "warning": note}
                              for note in scan.notes if note.startswith(WARNING)]
                 # Once per scan, for the scene and every view's points alike.
                 normals = timings.measure("load", shading_normals, scan.vertices, scan.faces)
@@ -219,16 +212,12 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
                                                 constant_radiance=None if environment else 1.0, normals=normals)
                     if environment is not None:
                         scene.set_environment_map(environment)
+                    provenance = Provenance(seed=task.seed, view=asdict(task), job_fingerprint=job_fingerprint,
+                                            scans_root=scans_root, hdri_root=hdri_root)
                     layers, meta = render_example(scene, scan, environment, camera,
                                                   Lighting(task.rotation_deg, task.ev), spp=job.render.spp,
                                                   seed=task.seed & 0xFFFFFFFF, example_id=task.key, timings=timings,
-                                                  denoise=job.render.denoise_settings)
-                    meta["seed"] = task.seed
-                    meta["view"] = asdict(task)
-                    meta["job_fingerprint"] = job_fingerprint
-                    meta["scan"]["source"] = _relative(scan.source, scans_root)
-                    if meta["hdri"] is not None and hdri_root is not None:
-                        meta["hdri"]["source"] = _relative(meta["hdri"]["source"], hdri_root)
+                                                  denoise=job.render.denoise_settings, provenance=provenance)
                     future = finisher.submit(_finish, sampler, camera, task.seed, layers, meta, job, timings)
                 except Exception as error:  # noqa: BLE001
                     _stop_if_interrupted()
@@ -290,8 +279,7 @@ def _finish(sampler, camera, seed: int, layers: dict, meta: dict, job: JobSpec, 
 
 
 def _prepare(job: JobSpec, source: ScanSource):
-    scan = clean_scan(load_scan(source), max_faces=job.scans.max_faces or None)
-    return canonicalise(scan, **source.frame, target_height=job.scans.target_height_m or None)
+    return prepare_scan(source, job.scans.max_faces or None, job.scans.target_height_m or None)
 
 
 def _encode(layers, meta, points, compression) -> dict[str, bytes]:

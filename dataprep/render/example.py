@@ -5,6 +5,7 @@ import functools
 import platform
 from dataclasses import dataclass
 from importlib import metadata as importlib_metadata
+from pathlib import Path
 
 import numpy as np
 
@@ -46,10 +47,31 @@ class Lighting:
     ev: float = 0.0             # stops on top of the HDRI's normalisation
 
 
+@dataclass(frozen=True)
+class Provenance:
+    """What an example's metadata records about where it came from, beyond the render itself."""
+
+    seed: int | None = None              # the seed as planned (default: the sampler's seed, its low 32 bits)
+    view: dict | None = None             # the view as planned (`dataprep render`'s task, `dataprep view`'s yaw)
+    job_fingerprint: str | None = None   # the render job's
+    scans_root: Path | None = None       # when given, the scan's and HDRI's sources are written
+    hdri_root: Path | None = None        # relative to these folders
+
+
+def relative_path(path, root) -> str:
+    """``path`` relative to ``root`` when it lies inside it, else as given."""
+    try:
+        return str(Path(path).resolve().relative_to(Path(root).resolve()))
+    except ValueError:
+        return str(path)
+
+
 def render_example(rs: RenderScene, scan: Scan, environment: Environment | None, camera: Camera,
                    lighting: Lighting, *, spp: int, seed: int, example_id: str,
-                   timings: Timings | None = None, denoise: DenoiseSettings | None = None) -> tuple[dict, dict]:
-    """Render the shaded RGB and the observation set for one camera; returns (layers, metadata).
+                   timings: Timings | None = None, denoise: DenoiseSettings | None = None,
+                   provenance: Provenance = Provenance()) -> tuple[dict, dict]:
+    """Render the shaded RGB and the observation set for one camera; returns (layers, metadata),
+    the metadata whole (docs/format.md, "Metadata"), ``provenance`` included.
 
     With ``denoise``, the RGB is denoised with the front albedo and normals as guides (dataprep.render.denoise)."""
     timings = timings or Timings()
@@ -70,15 +92,18 @@ def render_example(rs: RenderScene, scan: Scan, environment: Environment | None,
         "schema_version": schema.SCHEMA_VERSION,
         "example_id": example_id,
         "camera": camera.to_json(),
-        "scan": {"id": scan.scan_id, "source": str(scan.source),
+        "scan": {"id": scan.scan_id,
+                 "source": relative_path(scan.source, provenance.scans_root) if provenance.scans_root else str(scan.source),
                  "canonical_from_source": np.asarray(scan.transform).tolist(),
                  "faces": int(len(scan.faces)), "vertices": int(len(scan.vertices)), "notes": list(scan.notes)},
         "hdri": None if environment is None else {
-            "id": environment.hdri_id, "source": str(environment.source),
+            "id": environment.hdri_id,
+            "source": (relative_path(environment.source, provenance.hdri_root) if provenance.hdri_root
+                       else str(environment.source)),
             "rotation_deg": lighting.rotation_deg, "ev": lighting.ev,
             "mean_luminance": environment.mean_luminance, "normalisation": environment.normalisation,
             "scale": scale},
-        "seed": int(seed),
+        "seed": int(seed if provenance.seed is None else provenance.seed),
         "render": {"spp": int(spp), "denoise": denoised, "sampler": rs.sampler, "integrator": "path", "hide_emitters": True, "rfilter": "box",
                    "geometry_maps": "one ray through each pixel centre; back = reversed ray from beyond "
                                     "the bounding sphere (inverted z-buffer); pixels whose rays may have "
@@ -87,4 +112,8 @@ def render_example(rs: RenderScene, scan: Scan, environment: Environment | None,
         "background": {layer.name: layer.background for layer in schema.LAYERS},
         "software": software_versions(),
     }
+    if provenance.view is not None:
+        meta["view"] = provenance.view
+    if provenance.job_fingerprint is not None:
+        meta["job_fingerprint"] = provenance.job_fingerprint
     return layers, meta

@@ -10,15 +10,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dataprep.render.cameras import framed_camera
-from dataprep.inputs.canonical import canonicalise
-from dataprep.inputs.clean import clean_scan
 from dataprep.render.denoise import DenoiseSettings
-from dataprep.render.example import Lighting, render_example
+from dataprep.render.example import Lighting, Provenance, render_example
 from dataprep.format.exr import write_example
 from dataprep.inputs.hdri import Environment, load_environment
 from dataprep.format.preview import write_contact_sheet
 from dataprep.inputs.scan import Scan
-from dataprep.inputs.scans import load_scan, source_for_path
+from dataprep.inputs.prepare import prepare_scan
 from dataprep.render.scene import bounding_sphere, build_scene
 from dataprep.render.samplers import DEFAULT_SAMPLER, check_sampler
 from dataprep.render.timing import Timings
@@ -48,13 +46,6 @@ class ViewSettings:
         return DenoiseSettings.chosen(self.denoise, self.denoise_quality, self.keep_noisy)
 
 
-def prepare_scan(path: Path, max_faces: int | None = None, target_height: float | None = None) -> Scan:
-    """Load (with its sidecar), clean and put a scan in the canonical frame."""
-    source = source_for_path(Path(path))
-    scan = clean_scan(load_scan(source), max_faces=max_faces)
-    return canonicalise(scan, **source.frame, target_height=target_height)
-
-
 def camera_for(scan_radius: float, yaw_deg: float, settings: ViewSettings):
     # Canonical scans are centred at the origin (canonical.py), so the camera orbits it.
     return framed_camera(settings.camera, settings.resolution, (0.0, 0.0, 0.0), scan_radius, yaw_deg=yaw_deg,
@@ -76,10 +67,11 @@ def render_views(scan: Scan, environment: Environment | None, out: Path, yaws_de
     for k, yaw in enumerate(yaws_deg):
         example_id = f"{scan.scan_id}_v{k:03d}"
         camera = camera_for(radius, yaw, settings)
+        view = {"index": k, "yaw_deg": yaw, "pitch_deg": settings.pitch_deg}
         layers, meta = render_example(rs, scan, environment, camera, lighting or Lighting(),
                                       spp=settings.spp, seed=settings.seed + k, example_id=example_id,
-                                      timings=timings, denoise=settings.denoise_settings)
-        meta["view"] = {"index": k, "yaw_deg": yaw, "pitch_deg": settings.pitch_deg}
+                                      timings=timings, denoise=settings.denoise_settings,
+                                      provenance=Provenance(view=view))
         timings.measure("exr_write", write_example, out / f"{example_id}.exr", layers, settings.compression)
         (out / f"{example_id}.json").write_text(json.dumps(meta, indent=1))
         if previews:
