@@ -6,7 +6,7 @@ model.fields.SharpSoftplus (never makes subnormals) against torch's Softplus(bet
 On an Intel Xeon each operation on a subnormal takes a microcode assist. The 2-core Xeon CI has
 run on trained the tiny config ~2x slower than the 2-core AMD EPYC before this was fixed, and this
 was the largest part of it there (docs/ambiguity.md, "What differs between machines"). Both variants give the same
-weights (tests/test_networks.py); this script only times them, one torch thread, same data.
+weights (tests/model/test_networks.py); this script only times them, one torch thread, same data.
 """
 from __future__ import annotations
 

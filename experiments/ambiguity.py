@@ -1,6 +1,6 @@
 """The paper's central claims, checked on data that is ambiguous by construction (issue 6).
 
-    .venv/bin/python -m experiments.ambiguity --preset ci   --out out/ambiguity_ci   # tests/test_ambiguity.py
+    .venv/bin/python -m experiments.ambiguity --preset ci   --out out/ambiguity_ci   # tests/experiments/test_ambiguity.py
     .venv/bin/python -m experiments.ambiguity --preset full --out out/ambiguity      # docs/ambiguity.md
 
 Data: four synthetic people that are identical from the front and whose backs come in two

@@ -10,7 +10,7 @@ The hostile inputs of issue 23 follow the issue-15 kinds: declared counts and si
 worker's memory (`HOSTILE_SCAN_FAULTS`, `write_huge_texture_scan`, `write_huge_hdri`), files
 outside the scan folder, folder trees deeper than any layout (`write_deep_tree`), and good scans
 whose names no USTAR tar header holds (`LONG_NAMES`). They are kept apart from `SCAN_FAULTS` so
-that tests/test_inputs.py's set of kinds stays what it was.
+that tests/dataprep/inputs/test_inputs.py's set of kinds stays what it was.
 """
 from __future__ import annotations
 

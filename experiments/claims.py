@@ -1,5 +1,5 @@
 """The figures the ambiguity claims are judged by, computed from one results.json in one place, so
-that tests/test_ambiguity.py, the seed study (experiments/seed_spread.py) and docs/ambiguity.md read
+that tests/experiments/test_ambiguity.py, the seed study (experiments/seed_spread.py) and docs/ambiguity.md read
 the same numbers. docs/ambiguity.md explains each one.
 
 For each of the two observation sets of a sample (KINDS: the rendered surface, i.e. the 3D sample,

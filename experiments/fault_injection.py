@@ -2,7 +2,7 @@
 mid-job, a changed scan, a second render on the same folder, a full disk, resume.
 
     .venv/bin/python -m experiments.fault_injection --size full --out out/faults    # ~40 min on 2 cores
-    .venv/bin/python -m experiments.fault_injection --size test --out /tmp/faults   # ~5-9 min (tests/test_fault_injection.py)
+    .venv/bin/python -m experiments.fault_injection --size test --out /tmp/faults   # ~5-9 min (tests/experiments/test_fault_injection.py)
     .venv/bin/python -m experiments.fault_injection --tables out/faults/results.json  # the tables of docs/reliability.md
 
 Main job. Inputs: N synthetic people (dataprep.synth.procedural, seed = index) and M procedural skies, with

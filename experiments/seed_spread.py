@@ -6,7 +6,7 @@ Runs `python -m experiments.ambiguity --preset P --seed S --out OUT/seed_S` for 
 after the other (each run already uses both cores; a killed study resumes: every run resumes its
 own stages and finished runs are kept), then writes OUT/spread.md (one row per seed with the CPU it
 ran on and its wall time, then min / mean / max of each figure) and OUT/spread.json. The figures are
-experiments.claims.figures, the same numbers tests/test_ambiguity.py asserts on; docs/ambiguity.md
+experiments.claims.figures, the same numbers tests/experiments/test_ambiguity.py asserts on; docs/ambiguity.md
 holds the table of the study the thresholds were set from.
 """
 from __future__ import annotations

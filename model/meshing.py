@@ -59,7 +59,7 @@ SdfFn = Callable[[torch.Tensor], torch.Tensor]
 ColourFn = Callable[[torch.Tensor], torch.Tensor]
 
 # skimage's Lewiner marching cubes with gradient_direction="descent" winds faces so that their
-# right-hand normals point towards increasing values (checked by tests/test_meshing.py).
+# right-hand normals point towards increasing values (checked by tests/model/test_meshing.py).
 _GRADIENT_DIRECTION = "descent"
 
 

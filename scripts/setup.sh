@@ -21,16 +21,16 @@ if ! have_llvm; then
         echo "setup: no libLLVM >= 16 and no apt-get; install LLVM 16+ and set DRJIT_LIBLLVM_PATH" >&2
     fi
 fi
-# Debian's chromium for the browser test of `dataprep report` (tests/test_report.py drives it with
+# Debian's chromium for the browser test of `dataprep report` (tests/dataprep/checks/test_report.py drives it with
 # Playwright; `playwright install` downloads browsers and is never run). Optional: without it that
 # test skips.
 if [ ! -x /usr/bin/chromium ]; then
     if command -v apt-get >/dev/null; then
         export DEBIAN_FRONTEND=noninteractive
         apt-get install -y -qq chromium >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq chromium; } \
-            || echo "setup: chromium not installed; tests/test_report.py's browser test will skip" >&2
+            || echo "setup: chromium not installed; tests/dataprep/checks/test_report.py's browser test will skip" >&2
     else
-        echo "setup: no chromium and no apt-get; tests/test_report.py's browser test will skip" >&2
+        echo "setup: no chromium and no apt-get; tests/dataprep/checks/test_report.py's browser test will skip" >&2
     fi
 fi
 

@@ -27,7 +27,7 @@ def exr_threads(count: int):
     the caller's); the previous count is restored after it.
 
     The bytes do not depend on the count (blocks are compressed independently and written in
-    order; tests/test_exr.py checks it); a render worker gives it the cores its renderer has
+    order; tests/dataprep/format/test_exr.py checks it); a render worker gives it the cores its renderer has
     (docs/performance.md, "What was optimised, and by how much"). Restoring
     matters: OpenEXR's pool is process-global, and a process that forks while it holds threads
     (a torch DataLoader after rendering in the same process) leaves the children's decoders

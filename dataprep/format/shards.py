@@ -259,7 +259,7 @@ def write_shard(path: Path, examples: dict[str, dict[str, bytes]]) -> tuple[str,
     with open(partial, "wb") as f:
         # pax: a name over 100 bytes or not ASCII gets a pax record with its UTF-8 path (USTAR holds
         # neither); a short ASCII name gets no record, so those shards are byte for byte the USTAR
-        # ones of earlier versions (tests/test_shard_names.py).
+        # ones of earlier versions (tests/dataprep/format/test_shard_names.py).
         with tarfile.open(fileobj=f, mode="w", format=tarfile.PAX_FORMAT) as tar:
             for key in sorted(examples):
                 for ext in sorted(examples[key]):

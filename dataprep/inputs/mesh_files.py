@@ -5,7 +5,7 @@ short by an interrupted copy, loads as a partial mesh without a word. These chec
 file's own structure (OBJ records, the PLY header's counts, the GLB header and chunk lengths, a .gltf's buffers)
 and raise a ScanError naming the file, the line or byte count, and the reason. Written by hand
 because the readers the project uses do not refuse such files (trimesh 4 loaded the cut files of
-tests/test_mesh_files.py as partial meshes when this was written).
+tests/dataprep/inputs/test_mesh_files.py as partial meshes when this was written).
 
 Every count a file declares is bounded by the bytes that back it before any reader allocates
 from it (a 680-byte GLB whose POSITION accessor claimed 1e9 vertices and had no bufferView became

@@ -19,7 +19,7 @@ background) and never negative.
 
 Determinism: one OIDN CPU device per thread count, no thread affinity (a render worker shares the
 cores with Mitsuba's own threads). The same inputs, quality and thread count give the same bytes
-(tests/test_denoise.py); on this machine 1 and 2 threads gave the same bytes too (benchmarks/denoise.py
+(tests/dataprep/render/test_denoise.py); on this machine 1 and 2 threads gave the same bytes too (benchmarks/denoise.py
 reports it), which OIDN does not promise across thread counts or CPU instruction sets.
 """
 from __future__ import annotations

@@ -14,7 +14,7 @@ DEFAULT_SAMPLER = "multijitter"
 def multijitter_count(spp: int) -> int:
     """The sample count Mitsuba's multijitter actually takes for ``spp``: a grid of
     isqrt(spp) columns by as many rows as needed (mitsuba3 src/samplers/multijitter.cpp;
-    tests/test_shade.py checks it against Mitsuba itself)."""
+    tests/dataprep/render/test_shade.py checks it against Mitsuba itself)."""
     columns = max(1, math.isqrt(spp))
     return columns * -(-spp // columns)
 

@@ -26,7 +26,7 @@ from dataprep.jobs.spec import JobError, parse_job
 from dataprep.synth.procedural import write_synth_hdri, write_synth_person
 from dataprep.checks.verify import verify_dataset
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 CI_TINY = ROOT / "render_jobs" / "ci_tiny.toml"
 DATAPREP = str(Path(sys.executable).parent / "dataprep")
 

@@ -8,7 +8,7 @@ import trimesh
 from dataprep.inputs.canonical import canonicalise
 from dataprep.inputs.scan import Scan, ScanError
 
-ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"
+ASSETS = Path(__file__).resolve().parents[4] / "shared" / "assets"
 
 
 def box_scan(low, high, name="box.obj"):

@@ -19,7 +19,7 @@ from dataprep.jobs.spec import load_job
 from dataprep.checks.report import SECTIONS, evenly_spaced, write_report
 from dataprep.synth.procedural import write_synth_hdri, write_synth_person
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]

@@ -20,11 +20,11 @@ The mutations run in a child process capped at CAP bytes of address space, so a 
 allocates what a mutated header claims fails the test instead of exhausting the machine. The
 bigger run (10-30 ms a mutation on 2 cores)::
 
-    SHARD_FUZZ_MUTATIONS=50000 .venv/bin/python -m pytest tests/test_shard_fuzz.py -s
+    SHARD_FUZZ_MUTATIONS=50000 .venv/bin/python -m pytest tests/dataprep/format/test_shard_fuzz.py -s
 
 or without pytest, on any rendered dataset folder::
 
-    .venv/bin/python tests/test_shard_fuzz.py DATASET --count 50000 --seed 1
+    .venv/bin/python tests/dataprep/format/test_shard_fuzz.py DATASET --count 50000 --seed 1
 """
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 SHARD = "shard-000000.tar"
 MUTATIONS = int(os.environ.get("SHARD_FUZZ_MUTATIONS", "2000"))
 SEED = int(os.environ.get("SHARD_FUZZ_SEED", "0"))

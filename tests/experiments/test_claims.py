@@ -1,6 +1,6 @@
 """The figures the ambiguity claims are judged by (experiments/claims.py), on a hand-made
 results.json whose answers are known by construction, and the targets they are checked against.
-(The gains themselves are tested on hand-made people in tests/test_gains.py.)"""
+(The gains themselves are tested on hand-made people in tests/experiments/test_gains.py.)"""
 from __future__ import annotations
 
 import pytest

@@ -12,7 +12,7 @@ from PIL import Image
 from dataprep.inputs.scan import ScanError
 from dataprep.inputs.scans import discover_scans, load_scan, load_scan_path, source_for_path
 
-ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"
+ASSETS = Path(__file__).resolve().parents[4] / "shared" / "assets"
 
 
 def srgb(c8):

@@ -19,7 +19,7 @@ from dataprep.format.shards import file_sha256, iter_members, write_shard
 from dataprep.synth.procedural import write_synth_inputs
 from dataprep.checks.verify import verify_dataset
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 SHARD = "shard-000000.tar"
 
 

@@ -6,7 +6,7 @@ import pytest
 
 from dataprep.jobs.spec import JobError, JobSpec, load_job
 
-JOBS = Path(__file__).resolve().parents[1] / "render_jobs"
+JOBS = Path(__file__).resolve().parents[3] / "render_jobs"
 
 
 def test_default_toml_is_exactly_the_built_in_defaults():

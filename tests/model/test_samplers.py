@@ -10,7 +10,7 @@ from model.config import DiffusionConfig
 from model.diffusion import Diffusion
 from model.normalise import BACKGROUND
 from model.samplers import FINAL_ONLY, ddim_sample, ddim_timesteps, guided, initial_noise, render_plan
-from tests.test_diffusion import linear_abar   # the closed form, written once
+from tests.model.test_diffusion import linear_abar   # the closed form, written once
 
 
 @pytest.mark.parametrize("steps", [1, 2, 7, 100, 1000])

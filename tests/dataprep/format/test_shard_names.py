@@ -16,7 +16,7 @@ from conftest import synth_person_shards
 from dataprep.format.shards import iter_members, write_shard
 from model.data import ShardDataset
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 
 # Scan ids as the render job forms keys from them (<scan_id>_v<view>); each breaks USTAR's
 # 100-byte name field, and the last three are not ASCII.

@@ -192,7 +192,7 @@ def test_recycled_workers_do_not_hang_the_job(tmp_path):
         (tmp_path / "scans" / f"b{i}").mkdir(parents=True)
         ball.export(tmp_path / "scans" / f"b{i}" / "b.ply")
     command = [str(Path(sys.executable).parent / "dataprep"), "render", "--scans", str(tmp_path / "scans"),
-               "--job", str(Path(__file__).resolve().parents[1] / "render_jobs" / "ci_tiny.toml"),
+               "--job", str(Path(__file__).resolve().parents[3] / "render_jobs" / "ci_tiny.toml"),
                "--out", str(tmp_path / "out"), "--workers", "1", "--recycle-after-scans", "2", "--no-progress"]
     done = subprocess.run(command, capture_output=True, text=True, timeout=600, start_new_session=True)
     assert done.returncode == 0, done.stderr[-2000:]

@@ -25,9 +25,9 @@ from dataprep.jobs.spec import load_job
 from dataprep.format.shards import read_shard
 from dataprep.synth.procedural import write_synth_hdri, write_synth_person
 from dataprep.checks.verify import verify_dataset
-from test_gltf_skin import _rigged, _write_glb
+from conftest import _rigged, _write_glb
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 BUNDLED = ("spot", "CesiumMan")
 
 

@@ -1,6 +1,6 @@
 """Networks g, h (model.unet) and f, s (model.fields): shapes, gradient flow, geometric init, sampling.
 
-    .venv/bin/python -m pytest tests/test_networks.py -q -s     # -s prints the parameter counts
+    .venv/bin/python -m pytest tests/model/test_networks.py -q -s     # -s prints the parameter counts
 """
 from __future__ import annotations
 
@@ -309,7 +309,7 @@ def expected_counts(cfg: NetworkConfig) -> dict[str, int]:
 def test_parameter_counts_match_the_architecture_and_the_docs():
     """Counts by hand from the documented architecture (above), and the table of docs/model.md."""
     table = {}
-    for line in (Path(__file__).resolve().parents[1] / "docs" / "model.md").read_text().splitlines():
+    for line in (Path(__file__).resolve().parents[2] / "docs" / "model.md").read_text().splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
         if cells[0] in ("tiny", "paper") and len(cells) == 6:
             table[cells[0]] = [int(c.replace(",", "")) for c in cells[1:]]

@@ -26,7 +26,7 @@ import pytest
 from conftest import synth_person_shards
 from dataprep.format.shards import iter_members, write_shard
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 CAP = 2 << 30
 GiB = 1 << 30
 

@@ -43,7 +43,7 @@ print(json.dumps({"variant": mi.variant(), "compiled": compiled}))
 
 def test_new_camera_lighting_and_seed_compile_no_new_kernel(tmp_path):
     from pathlib import Path
-    result = subprocess.run([sys.executable, "-c", CHECK, str(Path(__file__).parent)], capture_output=True,
+    result = subprocess.run([sys.executable, "-c", CHECK, str(Path(__file__).resolve().parents[2])], capture_output=True,
                             text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     report = json.loads(result.stdout.strip().splitlines()[-1])

@@ -15,7 +15,7 @@ from PIL import Image
 
 from dataprep.format.colour import decode_srgb, srgb_table, srgb_to_linear
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 
 MEASURE = """
 import json, resource, sys

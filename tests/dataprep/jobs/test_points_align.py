@@ -23,7 +23,7 @@ from dataprep.format.shards import read_shard
 from dataprep.synth.procedural import write_synth_hdri
 from dataprep.checks.verify import verify_dataset
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 RES = 64
 
 

@@ -10,7 +10,7 @@ from dataprep.jobs.execute import run_job
 from dataprep.jobs.spec import load_job
 from dataprep.synth.procedural import write_synth_inputs
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def test_docs_snippet_reads_a_rendered_dataset(tmp_path):

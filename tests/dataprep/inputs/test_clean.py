@@ -8,7 +8,7 @@ import trimesh
 from dataprep.inputs.clean import clean_scan
 from dataprep.inputs.scan import Scan, ScanError
 
-ASSETS = Path(__file__).resolve().parents[2] / "shared" / "assets"
+ASSETS = Path(__file__).resolve().parents[4] / "shared" / "assets"
 
 # Two unit quads side by side; the UV seam runs along x = 1 (u = 0.5 on the left, 0.6 on the right).
 POSITIONS_UV = [

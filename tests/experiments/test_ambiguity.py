@@ -28,7 +28,7 @@ import pytest
 
 from experiments import claims
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 2400                    # 468 s beside one busy process on a 2-core EPYC (docs/ambiguity.md)
 MIN_SPEEDUP = 5.0
 ALBEDO_TOLERANCE = 0.05             # RMSE in albedo units ([0, 1])

@@ -18,7 +18,7 @@ from model.losses import TERMS
 from model.checkpoint import CHECKPOINT
 from model.train import NonFiniteLoss, train
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 JOB = {"seed": 3, "image": {"resolution": 64}, "camera": {"views_per_scan": 8, "pitch_jitter_deg": 5.0},
        "render": {"spp": 8}, "points": {"surface": 1024, "near_per_sigma": 512, "uniform": 128},
        "output": {"examples_per_shard": 4}}

@@ -19,7 +19,7 @@ from model.normalise import ALBEDO, BACKGROUND, DEPTHS, NORMALS
 from model.sample import from_shard_example, load_model, sample
 from model.train import train
 
-CONFIGS = Path(__file__).resolve().parents[1] / "model" / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "model" / "configs"
 ABLATIONS = {  # file -> channels the model must not diffuse
     "ablation_albedo_normals.toml": np.r_[DEPTHS[0], DEPTHS[1]],
     "ablation_albedo_depth.toml": np.r_[NORMALS[0], NORMALS[1]],
