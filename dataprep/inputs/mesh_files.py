@@ -59,16 +59,18 @@ def glb_document(data: bytes) -> dict:
     return json.loads(data[20:20 + json_length])
 
 
-def check_mesh_file(path: Path) -> None:
+def check_mesh_file(path: Path) -> list[str]:
+    """ScanError for a truncated or malformed file; else the notes on what was accepted as it is."""
     suffix = path.suffix.lower()
     if suffix == ".obj":
-        check_obj(path)
-    elif suffix == ".ply":
+        return check_obj(path)
+    if suffix == ".ply":
         check_ply(path)
     elif suffix == ".glb":
         check_glb(path)
     elif suffix == ".gltf":
         check_gltf(path)
+    return []
 
 
 def _numbers(fields: list[str]) -> bool:
@@ -88,9 +90,14 @@ def _corner(ref: str) -> tuple[int, int | None, int | None] | None:
     return int(v), (int(vt) if vt else None), (int(vn or vn_only) if (vn or vn_only) else None)
 
 
-def check_obj(path: Path) -> None:
+def check_obj(path: Path) -> list[str]:
     """Every v / vt / vn record has its numbers, every face at least three well-formed vertex
-    references ("i", "i/j", "i//k" or "i/j/k", integers) within the counts of the file."""
+    references ("i", "i/j", "i//k" or "i/j/k", integers) within the counts of the file.
+
+    One exporter habit is accepted with a note: faces that refer to normals in a file with no
+    ``vn`` record at all (the SMPL template writes ``f v/vt/vn`` and no normals). Normals are
+    recomputed from the geometry whatever a file holds (dataprep.inputs.normals), so the
+    references are ignored; trimesh reads such a file the same way."""
     counts = {"v": 0, "vt": 0, "vn": 0}
     largest = []    # (line number, largest |index| of v, vt, vn among the face's corners, or None)
     with open(path, encoding="utf-8", errors="replace") as f:
@@ -113,10 +120,18 @@ def check_obj(path: Path) -> None:
                         raise ScanError(path, f"line {number}: malformed face vertex {ref!r} (a cut-off record?)")
                 given = [[abs(c[k]) for c in corners if c[k] is not None] for k in range(3)]
                 largest.append((number, *(max(ix) if ix else None for ix in given)))
+    notes = []
+    dangling_normals = [number for number, _, _, vn in largest if vn is not None] if counts["vn"] == 0 else []
+    if dangling_normals:
+        notes.append(f"{len(dangling_normals)} faces refer to normals (first at line {dangling_normals[0]}) but the "
+                     f"file has no vn record: the references are ignored, normals are computed from the geometry")
     for number, *indices in largest:
         for index, kind in zip(indices, ("v", "vt", "vn")):
+            if kind == "vn" and dangling_normals:
+                continue
             if index is not None and not 1 <= index <= counts[kind]:
                 raise ScanError(path, f"line {number}: face refers to {kind} {index}, the file has {counts[kind]}")
+    return notes
 
 
 def check_ply(path: Path) -> None:

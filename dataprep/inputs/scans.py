@@ -215,7 +215,7 @@ def load_scan(source: ScanSource) -> Scan:
         inside(source, path, "the mesh")
         # Before check_mesh_file and trimesh, which would read what the file names.
         named, notes = named_textures(source)
-        check_mesh_file(path)     # truncated or malformed files are errors, not partial meshes
+        notes += check_mesh_file(path)     # truncated or malformed files are errors, not partial meshes
     except OSError as err:        # unreadable mesh or MTL (permissions, a folder named *.obj)
         raise ScanError(err.filename or path, f"cannot read: {err.strerror or err}") from None
     # The textures this module decodes itself (the sidecar's, or an OBJ/PLY's only one) reach

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import trimesh
+from PIL import Image
 
 from conftest import ASSETS as SHARED_ASSETS
 from dataprep.inputs.mesh_files import check_mesh_file
@@ -270,3 +271,37 @@ def test_an_obj_allocates_from_no_declared_count(tmp_path):
     # OBJ has no counts; a face naming vertex 1e9 is refused against the records the file holds.
     path = scan_folder(tmp_path, "far.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 1000000000\n") / "far.obj"
     _refused_quickly(path, r"far\.obj.*line 4: face refers to v 1000000000, the file has 3")
+
+
+def smpl_style_obj(mesh: trimesh.Trimesh, normals: bool) -> str:
+    """Faces written "f v/vt/vn", as the SMPL UV template does; with ``normals`` False the file
+    has no vn record at all (the template's habit), else one normal per vertex."""
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in mesh.vertices]
+    lines += [f"vt {u:.4f} {v:.4f}" for u, v in mesh.vertices[:, :2] * 0.5 + 0.5]
+    if normals:
+        lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in mesh.vertex_normals]
+    lines += [f"f {a + 1}/{a + 1}/{a + 1} {b + 1}/{b + 1}/{b + 1} {c + 1}/{c + 1}/{c + 1}" for a, b, c in mesh.faces]
+    return "\n".join(lines) + "\n"
+
+
+def test_faces_that_refer_to_normals_a_file_lacks_load_with_a_note(tmp_path):
+    """The SMPL template's habit: its faces name normals and it has none. trimesh reads it; the
+    normals are recomputed anyway, so the references are ignored and a note says so."""
+    mesh = ball()
+    folder = scan_folder(tmp_path, "smpl.obj", smpl_style_obj(mesh, normals=False).encode())
+    Image.new("RGB", (8, 8), (200, 150, 100)).save(folder / "albedo.png")
+    assert len(trimesh.load(folder / "smpl.obj", force="mesh", process=False).faces) == len(mesh.faces)
+    notes = check_mesh_file(folder / "smpl.obj")
+    assert notes == [f"{len(mesh.faces)} faces refer to normals (first at line {2 * len(mesh.vertices) + 1}) but "
+                     "the file has no vn record: the references are ignored, normals are computed from the geometry"]
+    scan = load_scan_path(folder / "smpl.obj")
+    assert len(scan.faces) == len(mesh.faces) and notes[0] in scan.notes
+
+
+def test_a_normal_index_beyond_the_files_normals_is_still_refused(tmp_path):
+    """Only a file with no normals at all is the exporter habit; one that has some and points past
+    them is cut or broken."""
+    text = smpl_style_obj(ball(), normals=True).replace("/1 ", "/99999 ", 1)
+    folder = scan_folder(tmp_path, "bad.obj", text.encode())
+    with pytest.raises(ScanError, match=r"line \d+: face refers to vn 99999, the file has 642"):
+        check_mesh_file(folder / "bad.obj")
