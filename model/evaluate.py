@@ -26,7 +26,7 @@ import igl
 import numpy as np
 
 from dataprep.format.manifest import MANIFEST
-from dataprep.format.shards import read_shard
+from dataprep.format.shards import decode_json, decode_members, iter_members
 
 from . import metrics
 from .data import expand_shards
@@ -98,32 +98,61 @@ def _mesh_metrics(mesh, points, seed: int, uniform: int | None) -> dict:
             "iou_near": _iou(predicted_inside, inside)}
 
 
+def distinct_scans_first(shards) -> list[tuple[Path, str, str]]:
+    """(shard, key, scan id) of every example, ordered so that any first N cover as many people as
+    there are: each scan's first view in shard order, then each scan's second view, and so on.
+    Reads the shards' JSON members only."""
+    by_scan: dict[str, list[tuple[Path, str]]] = {}
+    for path in expand_shards(shards):
+        for key, members in iter_members(path):
+            scan = decode_json(members["json"], f"{path}:{key}.json").get("scan", {}).get("id", key)
+            by_scan.setdefault(scan, []).append((path, key))
+    rounds = max((len(views) for views in by_scan.values()), default=0)
+    return [(*views[k], scan) for k in range(rounds) for scan, views in by_scan.items() if k < len(views)]
+
+
+def _selected_examples(shards, max_examples: int | None):
+    """The examples to score, distinct scans first, each decoded once, in that order."""
+    chosen = distinct_scans_first(shards)[:max_examples]
+    rank = {(path, key): i for i, (path, key, _) in enumerate(chosen)}
+    found = []
+    for path in dict.fromkeys(path for path, _, _ in chosen):
+        for key, members in iter_members(path):
+            if (path, key) in rank:
+                found.append((rank[path, key], path, decode_members(path, key, members)))
+    return [(path, example) for _, path, example in sorted(found, key=lambda item: item[0])]
+
+
 def evaluate(model, cfg, shards, *, num_samples: int, steps: int, max_examples: int | None = None,
              render_every: int = 0, mesh_resolution: int = DEFAULT_MESH_RESOLUTION, seed: int = 0,
              out: Path | None = None) -> dict:
-    per_example = {}
+    """The paper's metrics on the test examples of ``shards``; with ``max_examples``, the first
+    of them in distinct_scans_first's order (the report's ``scored`` lists them with their scan)."""
+    per_example, scored = {}, []
     lpips_reason = metrics.lpips_or_none(np.zeros((16, 16, 3)), np.zeros((16, 16, 3)))[1]
-    for path in expand_shards(shards):
-        uniform = uniform_kind(path)
-        for example in read_shard(path):
-            if max_examples is not None and len(per_example) >= max_examples:
-                break
-            cond = conditioning_from_example(example, cfg, f"{path}:")
-            result = sample(model, cfg, cond, num_samples=num_samples, steps=steps, render_every=render_every,
-                            seed=seed, mesh_resolution=mesh_resolution, render_surface=True)
-            surface, generated = result["x0_surface"], result["x0"]
-            shaded_surface, shaded_generated = shaded_images(model, cond, surface), shaded_images(model, cond, generated)
-            samples = []
-            for i in range(num_samples):
-                row = _image_metrics(surface[i], cond, shaded_surface[i])
-                row.update({X0BAR + k: v for k, v in _image_metrics(generated[i], cond, shaded_generated[i]).items()})
-                row.update(_mesh_metrics(result["meshes"][i], example.points, seed + i, uniform))
-                samples.append(row)
-            per_example[example.key] = {"samples": samples, "seconds_per_sample": result["seconds"]["per_sample"]}
-            if out is not None:
-                write_outputs(model, cond, result, Path(out) / "samples" / example.key)
+    uniform_of = {}
+    for path, example in _selected_examples(shards, max_examples):
+        if path not in uniform_of:
+            uniform_of[path] = uniform_kind(path)
+        uniform = uniform_of[path]
+        scored.append({"key": example.key, "scan": example.meta["scan"]["id"], "shard": str(path)})
+        cond = conditioning_from_example(example, cfg, f"{path}:")
+        result = sample(model, cfg, cond, num_samples=num_samples, steps=steps, render_every=render_every,
+                        seed=seed, mesh_resolution=mesh_resolution, render_surface=True)
+        surface, generated = result["x0_surface"], result["x0"]
+        shaded_surface, shaded_generated = shaded_images(model, cond, surface), shaded_images(model, cond, generated)
+        samples = []
+        for i in range(num_samples):
+            row = _image_metrics(surface[i], cond, shaded_surface[i])
+            row.update({X0BAR + k: v for k, v in _image_metrics(generated[i], cond, shaded_generated[i]).items()})
+            row.update(_mesh_metrics(result["meshes"][i], example.points, seed + i, uniform))
+            samples.append(row)
+        per_example[example.key] = {"samples": samples, "seconds_per_sample": result["seconds"]["per_sample"]}
+        if out is not None:
+            write_outputs(model, cond, result, Path(out) / "samples" / example.key)
     return {"num_samples": num_samples, "steps": steps, "render_every": render_every, "examples": per_example,
-            "summary": _summary(per_example), "lpips": f"not computed: {lpips_reason}" if lpips_reason else "computed"}
+            "scored": scored, "summary": _summary(per_example),
+            "lpips": f"not computed: {lpips_reason}" if lpips_reason else "computed"}
 
 
 def strategy_timings(model, cfg, shards, steps: int, mesh_resolution: int = DEFAULT_MESH_RESOLUTION) -> dict:
@@ -176,7 +205,9 @@ def markdown_table(report: dict) -> str:
     note = (f"\nRows 1-2 score the 3D sample: its surface rendered (observation set, shaded front) and its mesh; "
             f"row 3 the generator's last prediction x0_bar. IoU: points uniform in the scan's padded box; "
             f"IoU near: all labelled points (mostly within centimetres of the surface).\n"
-            f"LPIPS: {report['lpips']}. {len(report['examples'])} examples, {report['steps']} DDIM steps.")
+            f"LPIPS: {report['lpips']}. {len(report['examples'])} examples of "
+            f"{len({row['scan'] for row in report.get('scored', [])})} scans, distinct scans first "
+            f"({', '.join(row['key'] for row in report.get('scored', []))}), {report['steps']} DDIM steps.")
     return "\n".join([header, rule, best, mean, generator]) + "\n" + note + "\n"
 
 

@@ -117,3 +117,24 @@ def test_ssim_matches_a_hand_implementation():
     assert metrics.ssim(colour_noisy, colour) == pytest.approx(per_channel, rel=1e-6)
     # Control: the constants C1, C2 of another data range (L = 2) give another number: the range is pinned.
     assert abs(math.log(metrics.ssim(noisy, image) / hand_ssim(noisy, image, data_range=2.0))) > 1e-3
+
+
+def test_eval_takes_distinct_scans_first_then_their_next_views(tmp_path):
+    """`model eval --max-examples 2` on a test set of two people, three views each, in two shards
+    (the plan's order: all of a scan's views together) scores one view of each person, not two
+    views of the first; the order is every scan's first view, then every scan's second, ..."""
+    import json as json_module
+
+    from dataprep.format.shards import write_shard
+    from model.evaluate import distinct_scans_first
+
+    def example(scan, view):
+        return {"json": json_module.dumps({"scan": {"id": scan}}).encode(), "exr": b"", "npz": b""}
+
+    write_shard(tmp_path / "shard-000000.tar", {f"ann_v{k:03d}": example("ann", k) for k in range(3)})
+    write_shard(tmp_path / "shard-000001.tar", {f"bob_v{k:03d}": example("bob", k) for k in range(3)})
+    order = [(path.name, key, scan) for path, key, scan in distinct_scans_first(tmp_path)]
+    assert order == [("shard-000000.tar", "ann_v000", "ann"), ("shard-000001.tar", "bob_v000", "bob"),
+                     ("shard-000000.tar", "ann_v001", "ann"), ("shard-000001.tar", "bob_v001", "bob"),
+                     ("shard-000000.tar", "ann_v002", "ann"), ("shard-000001.tar", "bob_v002", "bob")]
+    assert {scan for _, _, scan in order[:2]} == {"ann", "bob"}
