@@ -71,7 +71,8 @@ def _unit_scale(scan: Scan, height: float, unit: str) -> tuple[float, str]:
                 return UNITS[name], name
         raise ScanError(scan.source, f"absurd scale: height along the up axis is {height:.6g} "
                                      "file units, which fits none of m (0.3-3), cm (30-300), "
-                                     "mm (300-3000); set unit in scan.toml")
+                                     "mm (300-3000); set unit (m, cm, mm, in) or height_m (the scan's real height, "
+                                     "for heads and busts) in scan.toml")
     if unit not in UNITS:
         raise ValueError(f"unit must be 'auto' or one of {', '.join(UNITS)}, not {unit!r}")
     metres = height * UNITS[unit]

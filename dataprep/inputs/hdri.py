@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from dataprep.format.colour import rows_per_chunk
-from dataprep.inputs.scan import ScanError
+from dataprep.inputs.scan import ScanError, require_folder
 from dataprep.variant import mitsuba
 
 HDRI_SUFFIXES = (".exr", ".hdr")
@@ -43,8 +43,7 @@ class Environment:
 
 def discover_hdris(root: Path) -> list[Path]:
     root = Path(root)
-    if not root.is_dir():
-        raise ScanError(root, "HDRI folder does not exist")
+    require_folder(root, "folder of HDRIs", "--hdri")
     return sorted(p for p in root.rglob("*") if p.suffix.lower() in HDRI_SUFFIXES and p.is_file())
 
 
@@ -190,6 +189,10 @@ def _read(path: Path, keep: bool) -> tuple[np.ndarray | None, float]:
     """(the (H, W, 3) float32 map if `keep`, its mean luminance), checked chunk by chunk: memory
     is the map (when kept) plus a chunk."""
     path = Path(path)
+    if path.is_dir():
+        found = sorted(p.name for p in path.iterdir() if p.suffix.lower() in HDRI_SUFFIXES)
+        raise ScanError(path, "is a folder, not an HDRI file: name one .exr or .hdr file"
+                              + (f" (it holds {', '.join(found[:4])}{' ...' if len(found) > 4 else ''})" if found else ""))
     if not path.is_file():
         raise ScanError(path, "HDRI file does not exist")
     if path.suffix.lower() not in HDRI_SUFFIXES:

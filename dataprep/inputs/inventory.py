@@ -22,8 +22,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from dataprep.inputs.hdri import HDRI_SUFFIXES, check_environment, hdri_id
-from dataprep.inputs.scan import ScanError
-from dataprep.inputs.scans import MESH_EXTS, SIDECAR, discover_scans, ScanSource
+from dataprep.inputs.scan import ScanError, require_folder
+from dataprep.inputs.scans import MESH_EXTS, SIDECAR, TEXTURE_DIRS, discover_scans, ScanSource
 from dataprep.format.shards import file_sha256, write_json_atomic
 
 HDRI_CHECKS = "hdri_checks.json"
@@ -88,10 +88,19 @@ def _skip_reason_for_scan_entry(entry: Path) -> str:
         return "hidden"
     if entry.name.startswith("__"):
         return "archive metadata folder (such as __MACOSX)"
+    root = entry.parent
+    if entry.is_dir() and entry.name.lower() in TEXTURE_DIRS and any(
+            p.suffix.lower() in MESH_EXTS for p in root.iterdir() if p.is_file()):
+        return (f"a texture folder beside a mesh: {root} looks like one scan's folder, not a folder of scans; "
+                f"give its parent (--scans {root.parent}) or render it alone with dataprep view --scan {root}")
     if entry.is_dir():
         files, too_deep = walk_files(entry)
         if not files and too_deep:
             return f"no mesh file within {MAX_DEPTH} folder levels (a deeper tree is not searched)"
+        links = sorted(p.name for p in entry.iterdir() if p.is_symlink() and p.is_dir())
+        if not files and links:
+            return (f"holds only symlinked folders ({', '.join(links[:4])}), which are not followed: link or "
+                    f"copy the scan folder itself into the scan root")
         if not files:
             return "empty folder (an interrupted download?)"
         nested = sorted(p for p in files if p.suffix.lower() in MESH_EXTS)
@@ -123,8 +132,7 @@ def hdri_inventory(root: Path) -> tuple[list[Path], list[Skipped]]:
     """The HDRI files under `root` (recursively, sorted as ``hdri.discover_hdris``) and every other
     file, skipped: hidden ones (also hidden .exr, such as macOS's ._sky.exr) and non-HDRI files."""
     root = Path(root)
-    if not root.is_dir():
-        raise ScanError(root, "HDRI folder does not exist")
+    require_folder(root, "folder of HDRIs", "--hdri")
     hdris, skipped = [], []
     files, too_deep = walk_files(root)
     skipped += [Skipped("hdri", str(folder.relative_to(root)), f"folder deeper than {MAX_DEPTH} levels: not searched")

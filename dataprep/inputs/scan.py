@@ -27,6 +27,17 @@ class ScanError(ValueError):
         return type(self), (self.path, self.reason)
 
 
+def require_folder(path: Path, what: str, option: str) -> None:
+    """ScanError unless ``path`` is a folder, saying what was found instead: nothing, or a file
+    (and the folder that holds it)."""
+    path = Path(path)
+    if path.is_dir():
+        return
+    if path.exists():
+        raise ScanError(path, f"is a file, not a {what}: {option} takes a folder (this file is in {path.parent})")
+    raise ScanError(path, f"{what} does not exist")
+
+
 @dataclass
 class Scan:
     """A triangle mesh with albedo, in the frame given by ``transform``."""

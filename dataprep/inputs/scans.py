@@ -51,7 +51,7 @@ from dataprep.inputs.canonical import AXES, EXPLICIT_RANGE_M, UNITS, rotation_to
 from dataprep.format.colour import decode_8bit_srgb, decode_srgb, linear_to_srgb, rows_per_chunk, srgb_to_linear
 from dataprep.inputs.gltf_pose import posed_gltf
 from dataprep.inputs.mesh_files import GLB_JSON, check_mesh_file, glb_document
-from dataprep.inputs.scan import Scan, ScanError
+from dataprep.inputs.scan import Scan, ScanError, require_folder
 
 MESH_EXTS = (".obj", ".ply", ".glb", ".gltf")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".tga", ".webp")
@@ -161,8 +161,10 @@ def discover_scans(root: Path) -> list[ScanSource]:
     """One ScanSource per scan under `root`, sorted by scan_id (then path), never raising for
     a single bad scan; ScanError only when `root` itself is not a folder."""
     root = Path(root)
-    if not root.is_dir():
-        raise ScanError(root, "scan root is not a folder")
+    if root.is_file() and root.suffix.lower() in MESH_EXTS:
+        raise ScanError(root, f"is a mesh file, not a folder of scans: --scans takes the folder that holds the "
+                              f"scans (here {root.parent.parent}); one scan renders with dataprep view --scan {root}")
+    require_folder(root, "folder of scans", "--scans")
     sources = []
     for entry in sorted(root.iterdir()):
         if entry.name.startswith((".", "__")):      # .git, __MACOSX and the like
@@ -380,12 +382,30 @@ def _has_prefix(name: str, prefix: str) -> bool:
     return name.startswith(prefix) and (not prefix or not name[len(prefix):len(prefix) + 1].isalnum())
 
 
+def _images(folder: Path) -> list[Path]:
+    """Image files in `folder` and its tex/ or textures/ subfolder."""
+    dirs = [folder, *(d for d in sorted(folder.iterdir()) if d.is_dir() and d.name.lower() in TEXTURE_DIRS)]
+    return [p for d in dirs for p in sorted(d.iterdir()) if p.is_file() and p.suffix.lower() in IMAGE_EXTS]
+
+
 def loose_textures(folder: Path, prefix: str = "") -> list[Path]:
     """Albedo-looking images in `folder` and its tex/ or textures/ subfolder."""
-    dirs = [folder, *(d for d in sorted(folder.iterdir()) if d.is_dir() and d.name.lower() in TEXTURE_DIRS)]
-    return [p for d in dirs for p in sorted(d.iterdir())
-            if p.is_file() and p.suffix.lower() in IMAGE_EXTS and _has_prefix(p.name, prefix)
-            and any(word in p.stem.lower() for word in ALBEDO_WORDS)]
+    return [p for p in _images(folder)
+            if _has_prefix(p.name, prefix) and any(word in p.stem.lower() for word in ALBEDO_WORDS)]
+
+
+def _no_albedo(source: ScanSource) -> str:
+    """The refusal of a scan without albedo: what images there are, and the rule they miss."""
+    images = [str(p.relative_to(source.folder)) for p in _images(source.folder)]
+    rule = (f"a loose texture's name contains one of {', '.join(ALBEDO_WORDS)}"
+            + (f" and starts with {source.texture_prefix!r}" if source.texture_prefix else ""))
+    if not images:
+        return (f"no albedo: neither UVs with a texture nor vertex colours, and no image in {source.folder} "
+                f"or its {'/, '.join(TEXTURE_DIRS)}/ subfolder")
+    shown = ", ".join(images[:6]) + (f" and {len(images) - 6} more" if len(images) > 6 else "")
+    return (f"no albedo: neither UVs with a texture nor vertex colours, and no loose texture: the images in "
+            f"{source.folder} ({shown}) miss the naming rule ({rule}); rename the albedo image to match it, "
+            f"or name it with albedo = \"...\" in {SIDECAR}")
 
 
 def read_texture(path: Path) -> tuple[np.ndarray, list[str]]:
@@ -537,8 +557,7 @@ def _albedo(source: ScanSource, parts: list[trimesh.Trimesh], fmt: str, named: l
         rgb = np.concatenate([np.asarray(p.vertex_attributes["color"], np.float64)[:, :3] for p in parts])
         linear = srgb_to_linear(np.clip(rgb / (255.0 if rgb.max() > 1 else 1.0), 0, 1)).astype(np.float32)
         return vertices, faces, None, None, linear, None, ["albedo from OBJ vertex colours (sRGB)"]
-    raise ScanError(path, "no albedo: neither UVs with a texture nor vertex colours "
-                          f"(and no loose texture in {source.folder})")
+    raise ScanError(path, _no_albedo(source))
 
 
 def _concatenate(parts) -> tuple[np.ndarray, np.ndarray]:
