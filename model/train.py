@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import time
 from pathlib import Path
 from typing import Callable
@@ -54,6 +55,8 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
     parameters."""
     dist = distributed.setup(device)
     out = Path(out)
+    shard_paths = expand_shards(shards)       # refused before anything is written
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.train.seed + dist.rank)
     np.random.seed(cfg.train.seed + dist.rank)
@@ -78,7 +81,6 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
     diffusion = Diffusion(cfg.diffusion)
     objective = Objective(model, diffusion, cfg)
     objective = DistributedDataParallel(objective) if dist.enabled else objective
-    shard_paths = expand_shards(shards)
     total_steps = max_steps if max_steps is not None else cfg.train.max_steps
     epoch_steps = cfg.train.checkpoint_every
     log_path = out / "metrics.jsonl"
@@ -89,6 +91,7 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
     steps_run = 0
     bar = tqdm(total=total_steps, initial=step, unit="step", disable=not (progress and dist.is_main))
     start = time.perf_counter()
+    finished = False
     try:
         while step < total_steps:
             epoch = step // epoch_steps
@@ -134,11 +137,16 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
                 bar.set_postfix(loss=f"{record['loss']:.4f}")
                 if dist.is_main and (step % cfg.train.checkpoint_every == 0 or step == total_steps):
                     save_checkpoint(checkpoint, model, ema, optimizer, step, cfg)
+        finished = True
     finally:
         bar.close()
         if board is not None:
             board.close()
         distributed.teardown()
+        # A run refused before its first step (shards at another resolution, a corrupt first
+        # example) leaves no folder behind that it created itself.
+        if not finished and created and steps_run == 0 and dist.is_main:
+            shutil.rmtree(out, ignore_errors=True)
     return {"step": step, "steps_run": steps_run, "first": first, "last": last, "checkpoint": str(checkpoint),
             "rank": dist.rank, "param_sha256": parameter_digest(model)}
 

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from conftest import synth_person_shards
+from model import cli as model_cli
 from model.config import load_config
 from model.losses import TERMS
 from model.checkpoint import CHECKPOINT
@@ -167,3 +168,24 @@ def test_deterministic_ablation_ignores_the_noisy_observations(shards, tmp_path)
     noisy = [training_losses(model, batch, Diffusion(diffusion_cfg.diffusion), diffusion_cfg,
                              torch.Generator().manual_seed(s))["vlb_generate"] for s in (1, 2)]
     assert noisy[0] != noisy[1]
+
+
+def test_a_refused_run_leaves_no_folder_behind(shards, tmp_path, capsys):
+    """`model train` refused for its arguments creates nothing: no shards match (refused before the
+    folder is made), or the shards are at another resolution than the config's (found at the
+    first batch: the folder this call made is removed). A folder that was there stays."""
+    from model.data import ResolutionError
+
+    config = _config(tmp_path)
+    assert model_cli.main(["train", "--shards", str(tmp_path / "none" / "*.tar"), "--config", str(config),
+                           "--out", str(tmp_path / "run_a"), "--no-progress"]) == 2
+    assert not (tmp_path / "run_a").exists()
+    wrong = tmp_path / "config_32.toml"
+    wrong.write_text(config.read_text().replace('preset = "tiny"\n', 'preset = "tiny"\n[network]\nresolution = 32\n'))
+    with pytest.raises(ResolutionError):
+        train(load_config(str(wrong)), shards, tmp_path / "run_b", max_steps=1, progress=False)
+    assert not (tmp_path / "run_b").exists()
+    (tmp_path / "mine").mkdir()
+    with pytest.raises(ResolutionError):
+        train(load_config(str(wrong)), shards, tmp_path / "mine", max_steps=1, progress=False)
+    assert (tmp_path / "mine").is_dir()
