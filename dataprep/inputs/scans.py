@@ -319,6 +319,9 @@ def named_textures(source: ScanSource) -> tuple[list[Path], list[str]]:
                     tex = _existing(mtl.parent, name)
                     if tex is None:
                         raise ScanError(mtl.parent / words[-1], f"texture named in {mtl.name} not found")
+                    if not str(tex).endswith(name.strip().strip('"').replace("\\", "/").split()[-1]):
+                        notes.append(f"texture {words[-1]} named in {mtl.name} found as "
+                                     f"{tex.relative_to(mtl.parent)} (letter case differs)")
                     # trimesh looks the name up beside the OBJ, not the MTL: that file may not leave either.
                     for candidate in (tex, _existing(path.parent, name)):
                         if candidate is not None:
@@ -369,12 +372,27 @@ def gltf_uris(path: Path) -> list[tuple[str, str]]:
 
 def _existing(folder: Path, name: str) -> Path | None:
     """A file named in a mesh or MTL: the whole name (it may hold spaces), else its last word
-    (map_Kd may carry options such as '-bm 0.5 file.png'); OBJ writers on Windows use '\\'."""
+    (map_Kd may carry options such as '-bm 0.5 file.png'); OBJ writers on Windows use '\\'.
+    Failing those, the one file whose path matches but for letter case (files made on Windows
+    or macOS, whose file systems ignore it; the caller notes the difference)."""
     name = name.strip().strip('"').replace("\\", "/")
-    for candidate in (name, name.split()[-1] if name.split() else name):
+    candidates = (name, name.split()[-1] if name.split() else name)
+    for candidate in candidates:
         if (folder / candidate).is_file():
             return folder / candidate
+    for candidate in candidates:
+        matches = _case_insensitive(folder, candidate)
+        if len(matches) == 1:
+            return matches[0]
     return None
+
+
+def _case_insensitive(folder: Path, relative: str) -> list[Path]:
+    """Files under ``folder`` whose path is ``relative`` but for letter case."""
+    paths = [folder]
+    for part in Path(relative).parts:
+        paths = [child for p in paths if p.is_dir() for child in p.iterdir() if child.name.lower() == part.lower()]
+    return [p for p in paths if p.is_file()]
 
 
 def _has_prefix(name: str, prefix: str) -> bool:

@@ -116,3 +116,31 @@ def test_an_absurd_scale_names_both_sidecar_keys_that_fix_it(tmp_path):
     assert message.startswith(f"{mesh}: absurd scale: height along the up axis is 0.001 file units")
     assert message.endswith("set unit (m, cm, mm, in) or height_m (the scan's real height, for heads and busts) "
                             "in scan.toml")
+
+
+def obj_with_mtl(folder: Path, map_kd: str, usemtl: bool = True) -> Path:
+    mesh = textured_obj(folder, "body.obj")
+    lines = mesh.read_text().splitlines()
+    head = ["mtllib body.mtl"] + (["usemtl skin"] if usemtl else [])
+    mesh.write_text("\n".join(head + lines) + "\n")
+    (folder / "body.mtl").write_text(f"newmtl skin\nKd 1 1 1\nmap_Kd {map_kd}\n")
+    return mesh
+
+
+@pytest.mark.parametrize("map_kd", ["-s 1 1 1 Textures\\Body_Albedo.PNG", '"Textures/Body_Albedo.PNG"'])
+def test_a_texture_named_with_windows_separators_options_and_other_letter_case_loads_with_a_note(tmp_path, map_kd):
+    """Exporters on Windows write backslashes, options before the file and the case the artist
+    typed; on Linux the file is textures/body_albedo.png. It is found, and the note says how."""
+    mesh = obj_with_mtl(tmp_path / "scan", map_kd)
+    image(tmp_path / "scan" / "textures" / "body_albedo.png")
+    scan = load_scan_path(mesh)
+    assert scan.texture_source == tmp_path / "scan" / "textures" / "body_albedo.png"
+    written = map_kd.split()[-1]                    # as the MTL writes it
+    assert f"texture {written} named in body.mtl found as textures/body_albedo.png (letter case differs)" in scan.notes
+
+
+def test_an_obj_without_usemtl_takes_its_only_material_texture(tmp_path):
+    mesh = obj_with_mtl(tmp_path / "scan", "albedo.png", usemtl=False)
+    image(tmp_path / "scan" / "albedo.png")
+    scan = load_scan_path(mesh)
+    assert scan.texture_source == tmp_path / "scan" / "albedo.png" and scan.uv is not None
