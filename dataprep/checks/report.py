@@ -32,6 +32,7 @@ from dataprep.format.colour import linear_to_srgb
 from dataprep.format.exr import decode_example
 from dataprep.format.manifest import MANIFEST
 from dataprep.format.preview import to_uint8
+from dataprep.format.sizes import format_bytes
 
 THUMBNAIL_MAX = 256    # pixels: larger thumbnails are reduced by an integer factor to at most this
 THUMBNAIL_SHOWN = 128  # pixels: width of a thumbnail on the page (small ones are enlarged, pixelated)
@@ -170,7 +171,6 @@ body { font: 14px/1.4 system-ui, sans-serif; margin: 2em auto; max-width: 1200px
 h1 { font-size: 1.6em; } h2 { border-bottom: 1px solid #ccc; margin-top: 2em; }
 table { border-collapse: collapse; margin: 0.5em 0; } td, th { border: 1px solid #ddd; padding: 2px 8px; text-align: left; }
 td.n { text-align: right; font-variant-numeric: tabular-nums; } th { background: #f3f3f3; }
-.scroll { max-height: 24em; overflow: auto; display: inline-block; }
 .bad { color: #b00; } .warn { color: #a60; } .ok { color: #070; }
 .grid { display: flex; flex-wrap: wrap; gap: 8px; }
 figure { margin: 0; width: %dpx; font-size: 11px; overflow-wrap: anywhere; }
@@ -183,15 +183,15 @@ def _e(value) -> str:
 
 
 def _table(name: str, headers: list[str], rows: list[list], numeric: set[int] = frozenset()) -> str:
-    """Table ``id=name`` (no header row when ``headers`` is empty; scrolling when long), or a
-    paragraph "none"; ``numeric``: the right-aligned columns."""
+    """Table ``id=name`` (no header row when ``headers`` is empty), or a paragraph "none";
+    ``numeric``: the right-aligned columns. Never in a scrolling box: the page shows all of it,
+    in a browser and in a full-page screenshot or print."""
     if not rows:
         return f"<p id={name}>none</p>"
     head = "<thead><tr>" + "".join(f"<th>{_e(h)}</th>" for h in headers) + "</tr></thead>" if headers else ""
     body = "".join("<tr>" + "".join(f"<td class=n>{_e(v)}</td>" if i in numeric else f"<td>{_e(v)}</td>"
                                     for i, v in enumerate(row)) + "</tr>" for row in rows)
-    table = f"<table id={name}>{head}<tbody>{body}</tbody></table>"
-    return f"<div class=scroll>{table}</div>" if len(rows) > 20 else table
+    return f"<table id={name}>{head}<tbody>{body}</tbody></table>"
 
 
 def _heading(title: str) -> str:
@@ -261,7 +261,7 @@ def render_html(stats: DatasetStats, title: str, seconds: float) -> str:
     summary = [
         ["examples (manifest)", n], ["examples read (JSON)", stats.examples],
         ["examples decoded (EXR)", f"{len(stats.decoded)} of {stats.examples}"],
-        ["shards", len(shards)], ["bytes", sum(s.get("bytes", 0) for s in shards)],
+        ["shards", len(shards)], ["size", format_bytes(sum(s.get("bytes", 0) for s in shards))],
         ["scans used / failed / skipped", f"{len(set(scans) - failed_scans)} / {len(failed_scans)} / {scan_skipped}"],
         ["HDRIs used / failed / skipped", f"{len(set(hdris) - failed_hdris)} / {len(failed_hdris)} / {hdri_skipped}"],
         ["warnings", len(warnings)], ["job fingerprint", m.get("job_fingerprint", "?")[:12]],
@@ -297,11 +297,14 @@ def render_html(stats: DatasetStats, title: str, seconds: float) -> str:
 
     parts.append(_heading("Shards"))
     sizes = [s.get("bytes", 0) / 2 ** 20 for s in shards]
-    parts.append(_img(_histograms([("examples per scan (failed: 0)", [row[2] for row in scan_rows]),
+    used_rows = [row for row in scan_rows if row[0] not in reasons]
+    parts.append(_img(_histograms([(f"examples per used scan ({len(scan_rows) - len(used_rows)} failed: see Inputs)",
+                                    [row[2] for row in used_rows]),
                                    ("shard size (MiB)", sizes),
                                    ("examples per shard", [s.get("count", 0) for s in shards])]), "shard sizes"))
-    parts.append(_table("shard-table", ["shard", "examples", "bytes", "sha256"],
-                        [[s["name"], s.get("count"), s.get("bytes"), s.get("sha256", "")[:12]] for s in shards], {1, 2}))
+    parts.append(_table("shard-table", ["shard", "examples", "size", "sha256"],
+                        [[s["name"], s.get("count"), format_bytes(s.get("bytes", 0)), s.get("sha256", "")[:12]]
+                         for s in shards], {1, 2}))
 
     parts.append(_heading("Cameras and lighting"))
     parts.append(f"<p>The planned view of every example read ({stats.examples}; the JSON <code>view</code>).</p>")

@@ -48,6 +48,7 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from dataprep.format.sizes import format_bytes
 from dataprep.inputs.scan import ScanError
 
 GiB = 1 << 30
@@ -88,16 +89,6 @@ class Estimate:
         shown = ", ".join(f"{name}: {format_bytes(size)}" for name, size in ranked[:limit])
         more = f", {len(ranked) - limit} more" if len(ranked) > limit else ""
         return f"{format_bytes(self.bytes)} ({shown}{more})" if ranked else format_bytes(self.bytes)
-
-
-def format_bytes(n: int | float) -> str:
-    """1536 -> '1.5 KiB', 7.2 * 2**30 -> '7.2 GiB'."""
-    n = float(n)
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
-        if abs(n) < 1024 or unit == "TiB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    raise AssertionError("unreachable")
 
 
 # ----------------------------------------------------------------------------------- the budget

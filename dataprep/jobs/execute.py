@@ -148,7 +148,8 @@ def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *
     whose estimate exceeds it fails before decoding, and local workers are held to it
     (RLIMIT_DATA), so an estimate that was wrong ends in that scan's failure, not a dead job.
     Raises Interrupted (SIGINT, SIGTERM), OutputStopped (writing into ``out`` failed), RenderError."""
-    from dataprep.inputs.budget import default_worker_memory, format_bytes
+    from dataprep.format.sizes import format_bytes
+    from dataprep.inputs.budget import default_worker_memory
     start = time.perf_counter()
     scans_root = Path(scans_root).resolve()
     hdri_root = Path(hdri_root).resolve() if hdri_root else None

@@ -156,7 +156,7 @@ def _where(slot: _Slot, reason: str) -> str:
     scan_id, view, estimate = slot.where
     text = f"{reason} while rendering scan {scan_id}" + (f" view {view}" if view is not None else "")
     if estimate:
-        from dataprep.inputs.budget import format_bytes
+        from dataprep.format.sizes import format_bytes
         text += f"; its estimated need was {format_bytes(estimate)}"
     return text
 

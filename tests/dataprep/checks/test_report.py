@@ -12,11 +12,13 @@ from html.parser import HTMLParser
 from pathlib import Path
 
 import pytest
+from PIL import Image
 
 from dataprep import cli as dataprep_cli
 from dataprep.jobs.execute import run_job
 from dataprep.jobs.spec import load_job
 from dataprep.checks.report import SECTIONS, evenly_spaced, write_report
+from dataprep.format.sizes import format_bytes
 from dataprep.synth.procedural import write_synth_hdri, write_synth_person
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -37,6 +39,8 @@ def dataset(tmp_path_factory) -> Path:
     write_synth_hdri(hdris / "sky.exr", seed=0)
     (hdris / "bad.exr").write_bytes(b"not an exr")
     (hdris / "notes.txt").write_text("not an HDRI\n")
+    for k in range(24):       # a long table (the skipped files): it must show whole, not in a scroll box
+        (hdris / f"readme_{k:02d}.txt").write_text("not an HDRI\n")
     out = root / "dataset"
     run_job(load_job(ROOT / "render_jobs" / "ci_tiny.toml"), scans, hdris, out, workers=0, progress=False)
     return out
@@ -158,12 +162,23 @@ def test_report_in_a_headless_browser(sync_api, report, manifest, tmp_path):
             for skipped in manifest["inputs"].get("skipped", []):
                 assert [skipped["kind"], skipped["path"], skipped["reason"]] in _table(page, "skipped")
             shards = _table(page, "shard-table")
-            assert [[s["name"], str(s["count"]), str(s["bytes"])] for s in manifest["shards"]] == [r[:3] for r in shards]
+            assert [[s["name"], str(s["count"]), format_bytes(s["bytes"])] for s in manifest["shards"]] == \
+                [r[:3] for r in shards]
+            assert summary["size"] == format_bytes(sum(s["bytes"] for s in manifest["shards"]))
+            # Every section whole: no element clips its content (a scrolling box would hide rows
+            # from a full-page screenshot or a print), and the screenshot is the page's height.
+            clipped = page.evaluate("""() => [...document.querySelectorAll('body *')]
+                .filter(e => e.scrollHeight > e.clientHeight + 1 && getComputedStyle(e).overflowY !== 'visible')
+                .map(e => e.tagName + '#' + e.id)""")
+            assert clipped == []
+            page_height = page.evaluate("document.documentElement.scrollHeight")
             assert _table(page, "hdris") == [["sky", "sky.exr", "4"]]
             assert dict(_table(page, "versions")) == {k: str(v) for k, v in manifest["software"].items()}
 
             screenshot.parent.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(screenshot), full_page=True)
+            with Image.open(screenshot) as shot:
+                assert shot.height == page_height
         finally:
             browser.close()
     assert errors == [] and failed == []

@@ -14,7 +14,8 @@ import OpenEXR
 import pytest
 
 from dataprep.inputs import budget
-from dataprep.inputs.budget import (Estimate, check_hdri, check_scan, default_worker_memory, format_bytes,
+from dataprep.format.sizes import format_bytes
+from dataprep.inputs.budget import (Estimate, check_hdri, check_scan, default_worker_memory,
                              hdri_estimate, machine_memory, scan_estimate)
 from dataprep.jobs.spec import ImageSpec, JobSpec
 from dataprep.render.points import PointSettings
