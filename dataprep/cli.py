@@ -104,7 +104,7 @@ def _render(args) -> int:
     if args.task_index is not None and not 0 <= args.task_index < args.num_tasks:
         raise RenderError(f"--task-index {args.task_index} is not in [0, {args.num_tasks})")
     job = load_job(args.job) if args.job else JobSpec()
-    summary = run_job(job, args.scans, args.hdri, args.out, workers=args.workers,
+    summary = run_job(job, args.scans, args.hdri, args.out, workers=args.workers, bare_ids=args.bare_ids,
                       recycle_after_scans=args.recycle_after_scans, ray_address=args.ray,
                       task_index=args.task_index, num_tasks=args.num_tasks, progress=not args.no_progress,
                       rerender_changed=args.rerender_changed, worker_memory=args.worker_memory)
@@ -167,8 +167,13 @@ def build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]
     _add_view_settings(p)
 
     p = commands.add_parser("render", help="render a dataset of WebDataset EXR shards from a job spec")
-    p.add_argument("--scans", type=Path, required=True, help="folder of scans (one subfolder or mesh each)")
-    p.add_argument("--hdri", type=Path, default=None, help="folder of .exr/.hdr maps; default: uniform white")
+    p.add_argument("--scans", type=Path, action="append", required=True,
+                   help="folder of scans (one subfolder or mesh each); repeat for several collections "
+                        "(ids are then prefixed with the folder's name)")
+    p.add_argument("--hdri", type=Path, action="append", default=None,
+                   help="folder of .exr/.hdr maps (repeatable); default: uniform white")
+    p.add_argument("--bare-ids", action="store_true",
+                   help="with several --scans: keep each folder's own scan ids (an id in two folders is refused)")
     p.add_argument("--job", type=Path, default=None, help="TOML job spec; default: built-in (= render_jobs/default.toml)")
     p.add_argument("--out", type=Path, default=Path("out/render"))
     p.add_argument("--workers", type=int, default=1,

@@ -274,8 +274,10 @@ def render_html(stats: DatasetStats, title: str, seconds: float) -> str:
                      + "".join(f"<li class=bad>{_e(p)}</li>" for p in stats.problems) + "</ul>")
 
     parts.append(_heading("Inputs"))
-    parts.append(f"<p>scans from <code>{_e(inputs.get('scans_root'))}</code>, HDRIs from "
-                 f"<code>{_e(inputs.get('hdri_root') or 'none (uniform white environment)')}</code></p>")
+    scan_folders = inputs.get("scans_roots") or [inputs.get("scans_root")]
+    hdri_folders = inputs.get("hdri_roots") or [inputs.get("hdri_root") or "none (uniform white environment)"]
+    parts.append("<p>scans from " + ", ".join(f"<code>{_e(f)}</code>" for f in scan_folders) + "; HDRIs from "
+                 + ", ".join(f"<code>{_e(f)}</code>" for f in hdri_folders) + "</p>")
     parts.append("<h3>Failed</h3>" + _table("failed", ["kind", "id", "path", "reason", "examples missing"], failures, {4}))
     parts.append("<h3>Skipped</h3>" + _table("skipped", ["kind", "path", "reason"],
                                              [[s.get("kind"), s.get("path"), s.get("reason")] for s in skipped]))

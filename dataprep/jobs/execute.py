@@ -27,8 +27,9 @@ from dataprep.jobs.pool import Broken, OutputFailed, ShardRun, WorkersCannotStar
 from dataprep.render.example import software_versions
 from dataprep.render.denoise import check_available
 from dataprep.inputs.hdri import hdri_id
-from dataprep.inputs.inventory import (HDRI_CHECKS, HdriCheck, Skipped, changed_inputs, check_hdris, hdri_failure, hdri_inventory,
-                     scan_inventory, write_hdri_checks)
+from dataprep.inputs.roots import as_roots, common_root, hdris_in_roots, scans_in_roots
+from dataprep.inputs.inventory import (HDRI_CHECKS, HdriCheck, Skipped, changed_inputs, check_hdris, hdri_failure,
+                                       write_hdri_checks)
 from dataprep.jobs.spec import JobSpec
 from dataprep.jobs.plan import Plan, make_plan
 from dataprep.format.shards import write_json_atomic
@@ -76,11 +77,13 @@ class Summary:
 
 
 def manifest_header(plan: Plan, scans_root: Path, hdri_root: Path | None, hdri_checks: list[HdriCheck],
-                    skipped: list[Skipped]) -> dict:
+                    skipped: list[Skipped], roots: tuple[list[Path], list[Path]] = ((), ())) -> dict:
     """Everything the manifest says besides the shards: job, plan, every input (used, refused as
-    ``input_failures``, skipped with its reason), software."""
+    ``input_failures``, skipped with its reason), software. With several scan or HDRI folders,
+    ``scans_root`` / ``hdri_root`` are their common parent and ``scans_roots`` / ``hdri_roots``
+    list them (a one-folder job's manifest has neither list)."""
     sha = {c.path: c.sha256 for c in hdri_checks}
-    return {
+    header = {
         "job": plan.job.to_dict(), "job_fingerprint": plan.job.fingerprint(),
         "plan_fingerprint": plan.fingerprint(),
         "inputs": {"scans_root": str(scans_root), "hdri_root": str(hdri_root) if hdri_root else None,
@@ -93,6 +96,10 @@ def manifest_header(plan: Plan, scans_root: Path, hdri_root: Path | None, hdri_c
         "shard_names": [s.name for s in plan.shards],
         "software": software_versions(),
     }
+    for key, given in (("scans_roots", roots[0]), ("hdri_roots", roots[1])):
+        if len(given) > 1:
+            header["inputs"][key] = [str(r) for r in given]
+    return header
 
 
 def _claim(out: Path, plan: Plan) -> None:
@@ -138,11 +145,14 @@ def _plan_difference(theirs: dict, mine: dict) -> str:
     return "; ".join(parts) or "same job and inputs, different planning rules (another dataprep version)"
 
 
-def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *, workers: int = 1,
-            recycle_after_scans: int = 16, ray_address: str | None = None, task_index: int | None = None,
-            num_tasks: int | None = None, progress: bool = True, rerender_changed: bool = False,
-            worker_memory: int | None = None) -> Summary:
+def run_job(job: JobSpec, scans_root: Path | list[Path], hdri_root: Path | list[Path] | None, out: Path, *,
+            workers: int = 1, recycle_after_scans: int = 16, ray_address: str | None = None,
+            task_index: int | None = None, num_tasks: int | None = None, progress: bool = True,
+            rerender_changed: bool = False, worker_memory: int | None = None, bare_ids: bool = False) -> Summary:
     """Render every unfinished shard of the plan (or of one slice) and write the manifest.
+
+    ``scans_root`` / ``hdri_root``: one folder, or several (dataprep.inputs.roots: ids, paths and
+    ``bare_ids``).
 
     ``worker_memory``: bytes each worker may use (default ``budget.default_worker_memory``): a scan
     whose estimate exceeds it fails before decoding, and local workers are held to it
@@ -151,8 +161,9 @@ def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *
     from dataprep.format.sizes import format_bytes
     from dataprep.inputs.budget import default_worker_memory
     start = time.perf_counter()
-    scans_root = Path(scans_root).resolve()
-    hdri_root = Path(hdri_root).resolve() if hdri_root else None
+    scan_roots, hdri_roots = as_roots(scans_root), as_roots(hdri_root)
+    scans_root = common_root(scan_roots)
+    hdri_root = common_root(hdri_roots) if hdri_roots else None
     out = Path(out)
     budget = worker_memory or default_worker_memory(max(1, workers))
     from dataprep.variant import mitsuba
@@ -166,10 +177,10 @@ def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *
                           f"(image resolution, views and points per shard), over the worker memory budget of "
                           f"{format_bytes(budget)} (--worker-memory); lower [output] examples_per_shard or "
                           "[points] counts, or give each worker more memory")
-    sources_found, skipped = scan_inventory(scans_root)
+    sources_found, skipped = scans_in_roots(scan_roots, bare_ids)
     checks = []
     if hdri_root:
-        candidates, skipped_hdris = hdri_inventory(hdri_root)
+        candidates, skipped_hdris = hdris_in_roots(hdri_roots)
         skipped += skipped_hdris
         if not candidates:
             raise RenderError(f"{hdri_root}: no .exr or .hdr files (leave out --hdri for a uniform white environment)")
@@ -191,7 +202,8 @@ def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *
             summary = _render_plan(plan, checks, skipped, scans_root, hdri_root, out, workers=workers,
                                    recycle_after_scans=recycle_after_scans, ray_address=ray_address,
                                    task_index=task_index, num_tasks=num_tasks, progress=progress,
-                                   rerender_changed=rerender_changed, budget=budget)
+                                   rerender_changed=rerender_changed, budget=budget,
+                                   roots=(scan_roots, hdri_roots))
     except FolderBusy as error:
         raise RenderError(str(error)) from error
     except OSError as error:         # the job's own files in `out` (job.json, hdri_checks.json, manifest)
@@ -202,7 +214,7 @@ def run_job(job: JobSpec, scans_root: Path, hdri_root: Path | None, out: Path, *
 
 def _render_plan(plan: Plan, checks, skipped, scans_root: Path, hdri_root: Path | None, out: Path, *, workers,
                  recycle_after_scans, ray_address, task_index, num_tasks, progress, rerender_changed,
-                 budget: int) -> Summary:
+                 budget: int, roots: tuple[list[Path], list[Path]] = ((), ())) -> Summary:
     job = plan.job
     _claim(out, plan)
     if checks:
@@ -260,7 +272,7 @@ def _render_plan(plan: Plan, checks, skipped, scans_root: Path, hdri_root: Path 
     finally:
         bar.close()
     summary.examples = sum(r["count"] for r in records)
-    header = manifest_header(plan, scans_root, hdri_root, checks, skipped)
+    header = manifest_header(plan, scans_root, hdri_root, checks, skipped, roots)
     summary.failures = [f for r in records for f in r["failures"]]
     summary.refused_hdris = header["input_failures"]
     summary.warnings = [w for r in records for w in r.get("warnings", [])]
