@@ -55,9 +55,6 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
     parameters."""
     dist = distributed.setup(device)
     out = Path(out)
-    shard_paths = expand_shards(shards)       # refused before anything is written
-    created = not out.exists()
-    out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.train.seed + dist.rank)
     np.random.seed(cfg.train.seed + dist.rank)
     model = DiffHuman(cfg).to(dist.device)
@@ -78,6 +75,10 @@ def train(cfg: Config, shards, out: Path, *, resume: bool = False, max_steps: in
         ema.load_state_dict(state["ema"])
         optimizer.load_state_dict(state["optimizer"])
         step = int(state["step"])
+    # Refused before anything is written: a resume with another config (above), then no shards.
+    shard_paths = expand_shards(shards)
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
     diffusion = Diffusion(cfg.diffusion)
     objective = Objective(model, diffusion, cfg)
     objective = DistributedDataParallel(objective) if dist.enabled else objective
