@@ -112,15 +112,16 @@ def distinct_scans_first(shards) -> list[tuple[Path, str, str]]:
 
 
 def _selected_examples(shards, max_examples: int | None):
-    """The examples to score, distinct scans first, each decoded once, in that order."""
+    """(shard, its uniform point kind, example) to score, distinct scans first, each decoded once."""
     chosen = distinct_scans_first(shards)[:max_examples]
     rank = {(path, key): i for i, (path, key, _) in enumerate(chosen)}
     found = []
     for path in dict.fromkeys(path for path, _, _ in chosen):
+        uniform = uniform_kind(path)
         for key, members in iter_members(path):
             if (path, key) in rank:
-                found.append((rank[path, key], path, decode_members(path, key, members)))
-    return [(path, example) for _, path, example in sorted(found, key=lambda item: item[0])]
+                found.append((rank[path, key], path, uniform, decode_members(path, key, members)))
+    return [item[1:] for item in sorted(found, key=lambda item: item[0])]
 
 
 def evaluate(model, cfg, shards, *, num_samples: int, steps: int, max_examples: int | None = None,
@@ -130,11 +131,7 @@ def evaluate(model, cfg, shards, *, num_samples: int, steps: int, max_examples: 
     of them in distinct_scans_first's order (the report's ``scored`` lists them with their scan)."""
     per_example, scored = {}, []
     lpips_reason = metrics.lpips_or_none(np.zeros((16, 16, 3)), np.zeros((16, 16, 3)))[1]
-    uniform_of = {}
-    for path, example in _selected_examples(shards, max_examples):
-        if path not in uniform_of:
-            uniform_of[path] = uniform_kind(path)
-        uniform = uniform_of[path]
+    for path, uniform, example in _selected_examples(shards, max_examples):
         scored.append({"key": example.key, "scan": example.meta["scan"]["id"], "shard": str(path)})
         cond = conditioning_from_example(example, cfg, f"{path}:")
         result = sample(model, cfg, cond, num_samples=num_samples, steps=steps, render_every=render_every,
