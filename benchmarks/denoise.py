@@ -116,18 +116,30 @@ class Scene:
     encode_s: float = 0.0   # one example's EXR (every layer), as a shard writer encodes it
 
 
-def make_scenes(tmp: Path, resolution: int, count: int) -> list[Scene]:
+# Held out: chosen before any band setting was measured and never used to choose one. Keenan
+# Crane's Spot (a real third-party textured scan, the only one in ../shared/assets besides CesiumMan;
+# not a human: a cow, whose thin legs, ears and horns are the silhouette detail a human's hands and hair
+# make) under the outdoor HDRI.
+HELD_OUT = ("spot", "potsdamer")
+
+
+def make_scenes(tmp: Path, resolution: int, count: int, held_out: bool = True) -> list[Scene]:
     synth = write_synth_person(tmp / "synth_person", seed=0)
-    scans = {"CesiumMan": ASSETS / "scans" / "CesiumMan" / "CesiumMan.glb", "synthetic": synth}
+    scans = {"CesiumMan": ASSETS / "scans" / "CesiumMan" / "CesiumMan.glb", "synthetic": synth,
+             HELD_OUT[0]: ASSETS / "scans" / "spot" / "spot_triangulated.obj"}
     hdris = {"studio": ASSETS / "hdri" / "studio_small_03_1k.hdr", "potsdamer": ASSETS / "hdri" / "potsdamer_platz_1k.hdr"}
     scenes = []
     for scan_name, scan_path in scans.items():
+        if scan_name == HELD_OUT[0] and not held_out:
+            continue
         scan = prepare_scan(scan_path)
         _, radius = bounding_sphere(scan.vertices)
         camera = camera_for(radius, YAW_DEG, ViewSettings(resolution=resolution))
         for hdri_name, hdri_path in hdris.items():
-            if len(scenes) == count:
-                return scenes
+            if scan_name == HELD_OUT[0] and hdri_name != HELD_OUT[1]:
+                continue
+            if scan_name != HELD_OUT[0] and len(scenes) == count:
+                continue
             environment = load_environment(hdri_path)
             rs = build_scene(scan, camera, environment, max_depth=MAX_DEPTH)
             rs.set_environment(0.0, environment.scale_for(0.0))

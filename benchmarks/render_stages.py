@@ -39,7 +39,7 @@ from dataprep.jobs.worker import _camera, _prepare, render_shard
 
 ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ROOT.parent / "shared" / "assets"
-PASSES = {"load": ("load",), "rgb": ("shaded_rgb",), "denoise": ("denoise",), "geometry": ("geometry_maps",),
+PASSES = {"load": ("load",), "rgb": ("shaded_rgb",), "band": ("band",), "denoise": ("denoise",), "geometry": ("geometry_maps",),
           "points": ("points",), "encode": ("encode",), "write": ("write",)}
 
 

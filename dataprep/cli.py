@@ -23,6 +23,7 @@ from dataprep.format.exr import ExrError
 from dataprep.format.shards import ShardError
 from dataprep.jobs.spec import JobError
 from dataprep.variant import VariantError
+from dataprep.render import band
 from dataprep.render.denoise import DENOISERS, QUALITIES, DenoiseSettings, check_available, check_request, check_resolution
 from dataprep.render.views import ViewSettings, render_scan_file
 
@@ -31,6 +32,13 @@ def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, not {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must not be negative, not {value}")
     return value
 
 
@@ -65,6 +73,10 @@ def _add_view_settings(p: argparse.ArgumentParser) -> None:
     p.add_argument("--denoise-quality", choices=QUALITIES, default=None,
                    help=f"with --denoise oidn: OIDN filter quality (default {DenoiseSettings.quality})")
     p.add_argument("--keep-noisy", action="store_true", help="with --denoise oidn: also write the raw RGB (layer rgb_noisy)")
+    p.add_argument("--band-width", type=_non_negative_int, default=d.band_width,
+                   help="with --band-spp: pixels from the silhouette that get the extra samples (docs/format.md)")
+    p.add_argument("--band-spp", type=_non_negative_int, default=d.band_spp,
+                   help="extra samples per pixel of the silhouette band, after the geometry maps")
     p.add_argument("--seed", type=int, default=d.seed, help="base seed; view k uses seed + k")
     p.add_argument("--max-faces", type=_positive_int, default=None, help="decimate the scan to this many faces")
     p.add_argument("--views", type=_positive_int, default=4, help="number of views, evenly spaced in yaw from 0")
@@ -77,10 +89,11 @@ def _settings(args) -> ViewSettings:
     check_request(args.denoise, quality, args.keep_noisy)
     check_resolution(args.denoise, args.resolution)
     check_available(args.denoise)
+    band.check_request(args.band_width, args.band_spp, args.sampler)
     return ViewSettings(resolution=args.resolution, camera=args.camera, fov_deg=args.fov,
                         pitch_deg=args.pitch, spp=args.spp, sampler=args.sampler, seed=args.seed,
                         max_faces=args.max_faces, denoise=args.denoise, denoise_quality=quality,
-                        keep_noisy=args.keep_noisy)
+                        keep_noisy=args.keep_noisy, band_width=args.band_width, band_spp=args.band_spp)
 
 
 def _yaws(n: int) -> list[float]:

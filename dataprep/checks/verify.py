@@ -30,6 +30,8 @@ Problems (``report.ok`` is False):
   loader refuses), wrong or missing point arrays, or any value outside docs/format.md (see
   :func:`check_layers` and :func:`check_points`); a raw ``rgb_noisy`` layer or a
   ``render.denoise`` record where the manifest's job does not ask for one, or none where it does;
+  a ``render.band`` record that differs from the job's band keys, or whose pixel count differs
+  from the band the example's own mask and ``rgb.A`` give (:func:`check_band`);
 
 Warnings (``report.warnings``; ``report.ok`` stays True): hidden ``.<name>.<pid>.partial``
 files (what an interrupted writer leaves; they never carry a final name, so no reader takes
@@ -48,6 +50,7 @@ import numpy as np
 from dataprep.format.exr import ExrError, decode_example
 from dataprep.format.manifest import MANIFEST
 from dataprep.format.point_arrays import POINT_ARRAYS
+from dataprep.format.silhouette_band import band_pixels
 from dataprep.format.schema import LAYERS, OBSERVATION_LAYERS, OPTIONAL_LAYERS, SCHEMA_VERSION
 from dataprep.format.shards import (EXTENSIONS, ShardError, camera_problems, check_exr_size, decode_json, decode_npz, file_sha256,
                      iter_members)
@@ -248,6 +251,8 @@ class _Context:
         denoise = render.get("denoise", "none" if render else None)
         self.denoised = None if denoise is None else denoise != "none"
         self.keep_noisy = None if denoise is None else self.denoised and render.get("keep_noisy") is True
+        # (band_width, band_spp) of the job's band pass, (0, 0) for none; None where the manifest does not say.
+        self.band = (render.get("band_width", 0), render.get("band_spp", 0)) if render else None
         fingerprint = manifest.get("job_fingerprint") if isinstance(manifest, dict) else None
         self.fingerprint = fingerprint if isinstance(fingerprint, str) else None
         self.seen: dict[str, str] = {}  # example key -> shard name
@@ -263,6 +268,7 @@ def _check_example(ctx: _Context, name: str, key: str, members: dict[str, bytes]
     missing = [ext for ext in EXTENSIONS if ext not in members]
     if missing:
         report.problems.append(f"{where}: lacks members {[f'{key}.{e}' for e in missing]}")
+    layers = meta = None
     if "exr" in members:
         try:
             check_exr_size(members["exr"], f"{key}.exr")
@@ -285,6 +291,8 @@ def _check_example(ctx: _Context, name: str, key: str, members: dict[str, bytes]
             if ctx.denoised is not None and (recorded is not None) != ctx.denoised:
                 report.problems.append(f"{where}: render.denoise is {'null' if recorded is None else 'set'}, but the "
                                        f"job's denoise is {'oidn' if ctx.denoised else 'none'}")
+    if meta is not None:
+        report.problems.extend(f"{where}: {p}" for p in check_band(meta, layers, ctx.band))
     if "npz" in members:
         try:
             points = decode_npz(members["npz"], f"{key}.npz")
@@ -294,6 +302,28 @@ def _check_example(ctx: _Context, name: str, key: str, members: dict[str, bytes]
             problems, warnings = check_points(points, ctx.points)
             report.problems.extend(f"{where}: {p}" for p in problems)
             report.warnings.extend(f"{where}: {w}" for w in warnings)
+
+
+def check_band(meta: dict, layers: dict | None, job_band: tuple | None) -> list[str]:
+    """An example's ``render.band`` record against its job's band keys and its own layers: the band
+    is a function of the stored mask and rgb.A (dataprep.render.band), so its pixel count is recounted."""
+    render = meta.get("render") if isinstance(meta.get("render"), dict) else {}
+    record = render.get("band")
+    if record is None:
+        return [] if job_band in (None, (0, 0)) else [f"render.band is null, but the job's band_width, band_spp "
+                                                        f"are {job_band[0]}, {job_band[1]}"]
+    if not isinstance(record, dict) or not all(isinstance(record.get(k), int) for k in ("width", "spp", "pixels")):
+        return [f"render.band must record the integers width, spp and pixels, got {record!r}"]
+    problems = []
+    if job_band is not None and (record["width"], record["spp"]) != tuple(job_band):
+        problems.append(f"render.band has width {record['width']}, spp {record['spp']}, but the job's band_width, "
+                        f"band_spp are {job_band[0]}, {job_band[1]}")
+    if layers is not None and "rgb" in layers and "mask" in layers:
+        count = len(band_pixels(layers["mask"][..., 0], layers["rgb"][..., 3], record["width"]))
+        if count != record["pixels"]:
+            problems.append(f"render.band.pixels is {record['pixels']}, but the mask and rgb.A give a band of "
+                            f"{count} pixels at width {record['width']}")
+    return problems
 
 
 def _check_shard(ctx: _Context, name: str, entry: dict | None) -> None:

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dataprep.render import band
+from dataprep.render.band import BandSettings
 from dataprep.render.denoise import DENOISERS, QUALITIES, DenoiseSettings, check_request, check_resolution
 from dataprep.render.points import PointSettings
 from dataprep.format.schema import LAYERS, LOSSLESS_COMPRESSIONS, OPTIONAL_LAYERS
@@ -53,11 +55,18 @@ class RenderSpec:
     denoise: str = DenoiseSettings.denoise           # "oidn": Open Image Denoise on the RGB, guided by the maps
     denoise_quality: str = DenoiseSettings.quality   # OIDN filter quality: "high", "balanced" or "fast"
     keep_noisy: bool = DenoiseSettings.keep_noisy    # with denoise: also keep the raw RGB as the layer rgb_noisy
+    band_width: int = BandSettings.width   # px from the silhouette whose pixels get band_spp more samples (0: none)
+    band_spp: int = BandSettings.spp       # extra samples per band pixel (dataprep.render.band)
 
     def validate(self) -> "RenderSpec":
         check_sampler(self.sampler, self.spp)
         check_request(self.denoise, self.denoise_quality, self.keep_noisy)
+        band.check_request(self.band_width, self.band_spp, self.sampler)
         return self
+
+    @property
+    def band_settings(self) -> BandSettings | None:
+        return BandSettings.chosen(self.band_width, self.band_spp)
 
     @property
     def denoise_settings(self) -> DenoiseSettings | None:
@@ -132,7 +141,8 @@ class JobSpec:
 
 # (section, key) -> its default; see JobSpec.fingerprint.
 ADDED_LATER = {("render", "denoise"): DenoiseSettings.denoise, ("render", "denoise_quality"): DenoiseSettings.quality,
-               ("render", "keep_noisy"): DenoiseSettings.keep_noisy}
+               ("render", "keep_noisy"): DenoiseSettings.keep_noisy, ("render", "band_width"): BandSettings.width,
+               ("render", "band_spp"): BandSettings.spp}
 
 
 CHOICES = {
@@ -149,10 +159,12 @@ POSITIVE = {("image", "resolution"), ("camera", "views_per_scan"), ("render", "s
 # Upper bounds where a larger value would exhaust memory or time long before it made sense: a shard's
 # examples are held in memory until it is written, and one scan's views all go into one shard.
 UPPER = {("image", "resolution"): 8192, ("camera", "views_per_scan"): 4096, ("render", "spp"): 1 << 16,
+         ("render", "band_spp"): 1 << 16, ("render", "band_width"): 8192,
          ("render", "max_depth"): 1024, ("output", "examples_per_shard"): 100_000,
          ("points", "surface"): 10_000_000, ("points", "near_per_sigma"): 10_000_000, ("points", "uniform"): 10_000_000}
 NON_NEGATIVE = {("camera", "yaw_span_deg"), ("camera", "yaw_jitter_deg"), ("camera", "pitch_jitter_deg"), ("camera", "roll_jitter_deg"),
-                ("lighting", "ev_jitter"), ("scans", "max_faces"), ("scans", "target_height_m")}
+                ("lighting", "ev_jitter"), ("scans", "max_faces"), ("scans", "target_height_m"),
+                ("render", "band_width"), ("render", "band_spp")}
 
 
 def _where(error: TableError) -> str:

@@ -35,7 +35,7 @@ from dataprep.render.timing import Timings
 from dataprep.variant import render_threads
 
 RECORDS_DIR = "records"
-STAGES = {"load": ("load",), "rgb": ("shaded_rgb", "denoise"), "geometry": ("geometry_maps",),
+STAGES = {"load": ("load",), "rgb": ("shaded_rgb", "band", "denoise"), "geometry": ("geometry_maps",),
           "points": ("points",), "write": ("encode", "write")}
 
 
@@ -217,7 +217,8 @@ def render_shard(job: JobSpec, shard: ShardTask, sources: dict[str, ScanSource],
                     layers, meta = render_example(scene, scan, environment, camera,
                                                   Lighting(task.rotation_deg, task.ev), spp=job.render.spp,
                                                   seed=task.seed & 0xFFFFFFFF, example_id=task.key, timings=timings,
-                                                  denoise=job.render.denoise_settings, provenance=provenance)
+                                                  denoise=job.render.denoise_settings, band=job.render.band_settings,
+                                                  provenance=provenance)
                     future = finisher.submit(_finish, sampler, camera, task.seed, layers, meta, job, timings)
                 except Exception as error:  # noqa: BLE001
                     _stop_if_interrupted()

@@ -11,6 +11,7 @@ import numpy as np
 
 from dataprep.format import schema
 from dataprep.render.cameras import Camera
+from dataprep.render.band import BandSettings, sample_band
 from dataprep.render.denoise import DenoiseSettings, denoise_example
 from dataprep.inputs.hdri import Environment
 from dataprep.render.observe import observe
@@ -69,11 +70,13 @@ def relative_path(path, root) -> str:
 def render_example(rs: RenderScene, scan: Scan, environment: Environment | None, camera: Camera,
                    lighting: Lighting, *, spp: int, seed: int, example_id: str,
                    timings: Timings | None = None, denoise: DenoiseSettings | None = None,
-                   provenance: Provenance = Provenance()) -> tuple[dict, dict]:
+                   band: BandSettings | None = None, provenance: Provenance = Provenance()) -> tuple[dict, dict]:
     """Render the shaded RGB and the observation set for one camera; returns (layers, metadata),
     the metadata whole (docs/format.md, "Metadata"), ``provenance`` included.
 
-    With ``denoise``, the RGB is denoised with the front albedo and normals as guides (dataprep.render.denoise)."""
+    With ``band``, the pixels next to the silhouette get more samples once the mask is known
+    (dataprep.render.band); with ``denoise``, the RGB is then denoised with the front albedo and
+    normals as guides (dataprep.render.denoise)."""
     timings = timings or Timings()
     scale = 1.0
     if environment is not None:
@@ -83,6 +86,9 @@ def render_example(rs: RenderScene, scan: Scan, environment: Environment | None,
     # (dataprep.jobs.worker), and they are over before the short geometry pass starts.
     rgba = timings.measure("shaded_rgb", shade, rs, camera, spp, seed)
     maps = observe(rs, camera, timings)
+    banded = None
+    if band is not None:
+        rgba, banded = timings.measure("band", sample_band, rs, camera, rgba, maps["mask"][..., 0], band, spp, seed)
     layers = {"rgb": rgba, **maps}
     denoised = None
     if denoise is not None:
@@ -104,7 +110,7 @@ def render_example(rs: RenderScene, scan: Scan, environment: Environment | None,
             "mean_luminance": environment.mean_luminance, "normalisation": environment.normalisation,
             "scale": scale},
         "seed": int(seed if provenance.seed is None else provenance.seed),
-        "render": {"spp": int(spp), "denoise": denoised, "sampler": rs.sampler, "integrator": "path", "hide_emitters": True, "rfilter": "box",
+        "render": {"spp": int(spp), "band": banded, "denoise": denoised, "sampler": rs.sampler, "integrator": "path", "hide_emitters": True, "rfilter": "box",
                    "geometry_maps": "one ray through each pixel centre; back = reversed ray from beyond "
                                     "the bounding sphere (inverted z-buffer); pixels whose rays may have "
                                     "slipped through a mesh edge traced again 1/1000 px off centre "

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dataprep.render.cameras import framed_camera
+from dataprep.render.band import BandSettings
 from dataprep.render.denoise import DenoiseSettings
 from dataprep.render.example import Lighting, Provenance, render_example
 from dataprep.format.exr import write_example
@@ -40,10 +41,16 @@ class ViewSettings:
     denoise: str = DenoiseSettings.denoise           # "oidn": denoise the RGB with the maps as guides
     denoise_quality: str = DenoiseSettings.quality   # OIDN filter quality
     keep_noisy: bool = DenoiseSettings.keep_noisy    # with denoise: keep the raw RGB as the layer rgb_noisy
+    band_width: int = BandSettings.width   # px from the silhouette whose pixels get band_spp more samples
+    band_spp: int = BandSettings.spp       # extra samples per band pixel (dataprep.render.band)
 
     @property
     def denoise_settings(self) -> DenoiseSettings | None:
         return DenoiseSettings.chosen(self.denoise, self.denoise_quality, self.keep_noisy)
+
+    @property
+    def band_settings(self) -> BandSettings | None:
+        return BandSettings.chosen(self.band_width, self.band_spp)
 
 
 def camera_for(scan_radius: float, yaw_deg: float, settings: ViewSettings):
@@ -70,7 +77,7 @@ def render_views(scan: Scan, environment: Environment | None, out: Path, yaws_de
         view = {"index": k, "yaw_deg": yaw, "pitch_deg": settings.pitch_deg}
         layers, meta = render_example(rs, scan, environment, camera, lighting or Lighting(),
                                       spp=settings.spp, seed=settings.seed + k, example_id=example_id,
-                                      timings=timings, denoise=settings.denoise_settings,
+                                      timings=timings, denoise=settings.denoise_settings, band=settings.band_settings,
                                       provenance=Provenance(view=view))
         timings.measure("exr_write", write_example, out / f"{example_id}.exr", layers, settings.compression)
         (out / f"{example_id}.json").write_text(json.dumps(meta, indent=1))
