@@ -77,6 +77,8 @@ def _add_view_settings(p: argparse.ArgumentParser) -> None:
                    help="with --band-spp: pixels from the silhouette that get the extra samples (docs/format.md)")
     p.add_argument("--band-spp", type=_non_negative_int, default=d.band_spp,
                    help="extra samples per pixel of the silhouette band, after the geometry maps")
+    p.add_argument("--band-denoised", action="store_true",
+                   help="with --band-spp and --denoise oidn: the band takes the denoiser's output (default: its raw samples)")
     p.add_argument("--seed", type=int, default=d.seed, help="base seed; view k uses seed + k")
     p.add_argument("--max-faces", type=_positive_int, default=None, help="decimate the scan to this many faces")
     p.add_argument("--views", type=_positive_int, default=4, help="number of views, evenly spaced in yaw from 0")
@@ -89,11 +91,12 @@ def _settings(args) -> ViewSettings:
     check_request(args.denoise, quality, args.keep_noisy)
     check_resolution(args.denoise, args.resolution)
     check_available(args.denoise)
-    band.check_request(args.band_width, args.band_spp, args.sampler)
+    band.check_request(args.band_width, args.band_spp, args.sampler, args.band_denoised, args.denoise)
     return ViewSettings(resolution=args.resolution, camera=args.camera, fov_deg=args.fov,
                         pitch_deg=args.pitch, spp=args.spp, sampler=args.sampler, seed=args.seed,
                         max_faces=args.max_faces, denoise=args.denoise, denoise_quality=quality,
-                        keep_noisy=args.keep_noisy, band_width=args.band_width, band_spp=args.band_spp)
+                        keep_noisy=args.keep_noisy, band_width=args.band_width, band_spp=args.band_spp,
+                        band_denoised=args.band_denoised)
 
 
 def _yaws(n: int) -> list[float]:

@@ -319,10 +319,17 @@ def check_band(meta: dict, layers: dict | None, job_band: tuple | None) -> list[
         problems.append(f"render.band has width {record['width']}, spp {record['spp']}, but the job's band_width, "
                         f"band_spp are {job_band[0]}, {job_band[1]}")
     if layers is not None and "rgb" in layers and "mask" in layers:
-        count = len(band_pixels(layers["mask"][..., 0], layers["rgb"][..., 3], record["width"]))
-        if count != record["pixels"]:
+        pixels = band_pixels(layers["mask"][..., 0], layers["rgb"][..., 3], record["width"])
+        if len(pixels) != record["pixels"]:
             problems.append(f"render.band.pixels is {record['pixels']}, but the mask and rgb.A give a band of "
-                            f"{count} pixels at width {record['width']}")
+                            f"{len(pixels)} pixels at width {record['width']}")
+        # A band kept raw under a denoiser is, pixel for pixel, the raw RGB where that was kept.
+        if record.get("denoised") is False and render.get("denoise") is not None and "rgb_noisy" in layers:
+            differs = (layers["rgb"].reshape(-1, 4)[pixels] != layers["rgb_noisy"].reshape(-1, 4)[pixels]).any(axis=1)
+            if differs.any():
+                row, col = divmod(int(pixels[np.flatnonzero(differs)[0]]), layers["rgb"].shape[1])
+                problems.append(f"render.band says the band kept its raw samples, but rgb differs from rgb_noisy at "
+                                f"band pixel (row {row}, column {col})")
     return problems
 
 

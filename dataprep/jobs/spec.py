@@ -57,16 +57,17 @@ class RenderSpec:
     keep_noisy: bool = DenoiseSettings.keep_noisy    # with denoise: also keep the raw RGB as the layer rgb_noisy
     band_width: int = BandSettings.width   # px from the silhouette whose pixels get band_spp more samples (0: none)
     band_spp: int = BandSettings.spp       # extra samples per band pixel (dataprep.render.band)
+    band_denoised: bool = BandSettings.denoised  # with denoise: the band takes the denoiser's output, not its raw samples
 
     def validate(self) -> "RenderSpec":
         check_sampler(self.sampler, self.spp)
         check_request(self.denoise, self.denoise_quality, self.keep_noisy)
-        band.check_request(self.band_width, self.band_spp, self.sampler)
+        band.check_request(self.band_width, self.band_spp, self.sampler, self.band_denoised, self.denoise)
         return self
 
     @property
     def band_settings(self) -> BandSettings | None:
-        return BandSettings.chosen(self.band_width, self.band_spp)
+        return BandSettings.chosen(self.band_width, self.band_spp, self.band_denoised)
 
     @property
     def denoise_settings(self) -> DenoiseSettings | None:
@@ -142,7 +143,7 @@ class JobSpec:
 # (section, key) -> its default; see JobSpec.fingerprint.
 ADDED_LATER = {("render", "denoise"): DenoiseSettings.denoise, ("render", "denoise_quality"): DenoiseSettings.quality,
                ("render", "keep_noisy"): DenoiseSettings.keep_noisy, ("render", "band_width"): BandSettings.width,
-               ("render", "band_spp"): BandSettings.spp}
+               ("render", "band_spp"): BandSettings.spp, ("render", "band_denoised"): BandSettings.denoised}
 
 
 CHOICES = {

@@ -20,6 +20,13 @@ with the same inputs and thread count the same bytes (tests/dataprep/render/test
 by hand: Mitsuba renders whole films or crop windows, and a crop window per band tile recompiles
 its kernels for every offset (measured in benchmarks/denoise.py).
 
+With a denoiser the band keeps its raw samples (``band_denoised`` false, the default): OIDN filters
+the merged image, and the band's pixels then take back their raw values. Measured on the four
+benchmark scenes (docs/performance.md), a band pixel denoised was 1.3-3x raw 64 spp's error, more
+than its own raw value at 8 + 120 spp: next to the background OIDN keeps the edge but biases it,
+so extra samples under the denoiser bought little; kept raw they reduce the band's error as
+1 / spp does.
+
 The merge is exact for the box filter the films use: a pixel's value is the mean of its samples'
 radiance (0 for a miss) and its alpha the fraction that hit, so the merged pixel is
 ``(spp_1 x first + spp_2 x band) / (spp_1 + spp_2)``, RGB premultiplied as before.
@@ -43,24 +50,28 @@ BAND_SEED_XOR = 0x9E3779B9
 
 @dataclass(frozen=True)
 class BandSettings:
-    """The job's ``[render] band_width`` and ``band_spp`` (0 and 0: no band pass)."""
+    """The job's ``[render] band_width``, ``band_spp`` (0 and 0: no band pass) and ``band_denoised``."""
 
-    width: int = 0   # pixels from the silhouette (chessboard distance) that get extra samples
-    spp: int = 0     # extra samples per band pixel, on top of the job's spp
+    width: int = 0          # pixels from the silhouette (chessboard distance) that get extra samples
+    spp: int = 0            # extra samples per band pixel, on top of the job's spp
+    denoised: bool = False  # with a denoiser: the band takes the denoiser's output (False: keeps its raw samples)
 
     @classmethod
-    def chosen(cls, width: int, spp: int) -> "BandSettings | None":
+    def chosen(cls, width: int, spp: int, denoised: bool = False) -> "BandSettings | None":
         """The settings a job asks for; None for no band pass."""
-        return None if width == 0 and spp == 0 else cls(width, spp)
+        return None if width == 0 and spp == 0 else cls(width, spp, denoised)
 
 
-def check_request(width: int, spp: int, sampler: str) -> None:
+def check_request(width: int, spp: int, sampler: str, denoised: bool = False, denoise: str = "none") -> None:
     """ValueError for band settings that contradict each other or that the sampler cannot honour."""
     if width < 0 or spp < 0:
         raise ValueError(f"band_width (--band-width) = {width}, band_spp (--band-spp) = {spp}: neither may be negative")
     if (width == 0) != (spp == 0):
         raise ValueError(f"band_width (--band-width) = {width}, band_spp (--band-spp) = {spp}: give both (a band "
                          "pass) or neither")
+    if denoised and (spp == 0 or denoise == "none"):
+        raise ValueError("band_denoised (--band-denoised) needs a band pass and a denoiser (band_width, band_spp and "
+                         "denoise = \"oidn\")")
     if spp:
         try:
             check_sampler(sampler, spp)
@@ -119,8 +130,8 @@ def merge(rgba: np.ndarray, pixels: np.ndarray, band: np.ndarray, first_spp: int
 
 
 def sample_band(rs: RenderScene, camera: Camera, rgba: np.ndarray, mask: np.ndarray, settings: BandSettings,
-                first_spp: int, seed: int) -> tuple[np.ndarray, dict]:
-    """The RGB with its band re-sampled, and the metadata block that records it."""
+                first_spp: int, seed: int) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The RGB with its band re-sampled, the band's pixels, and the metadata block that records it."""
     pixels = band_pixels(mask, rgba[..., 3], settings.width)
     stream = band_seed(seed)
     band = band_samples(rs, camera, pixels, settings.spp, stream)
@@ -128,5 +139,13 @@ def sample_band(rs: RenderScene, camera: Camera, rgba: np.ndarray, mask: np.ndar
               "pixel_spp": f"{first_spp + settings.spp} in the band, {first_spp} elsewhere",
               "selection": "covered pixels (centre hit or alpha > 0) within width px (chessboard) of a pixel "
                            "whose centre misses the scan",
-              "merge": "mean of both passes' samples, weighted by their counts"}
-    return merge(rgba, pixels, band, first_spp, settings.spp), record
+              "merge": "mean of both passes' samples, weighted by their counts",
+              "denoised": settings.denoised}
+    return merge(rgba, pixels, band, first_spp, settings.spp), pixels, record
+
+
+def keep_raw_band(denoised: np.ndarray, raw: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """The denoised (H, W, 4) image with the band's ``pixels`` set back to their raw values."""
+    kept = np.array(denoised, np.float32)
+    kept.reshape(-1, 4)[pixels] = np.asarray(raw, np.float32).reshape(-1, 4)[pixels]
+    return kept

@@ -11,7 +11,7 @@ import numpy as np
 
 from dataprep.format import schema
 from dataprep.render.cameras import Camera
-from dataprep.render.band import BandSettings, sample_band
+from dataprep.render.band import BandSettings, keep_raw_band, sample_band
 from dataprep.render.denoise import DenoiseSettings, denoise_example
 from dataprep.inputs.hdri import Environment
 from dataprep.render.observe import observe
@@ -86,14 +86,18 @@ def render_example(rs: RenderScene, scan: Scan, environment: Environment | None,
     # (dataprep.jobs.worker), and they are over before the short geometry pass starts.
     rgba = timings.measure("shaded_rgb", shade, rs, camera, spp, seed)
     maps = observe(rs, camera, timings)
-    banded = None
+    banded = band_pixels = None
     if band is not None:
-        rgba, banded = timings.measure("band", sample_band, rs, camera, rgba, maps["mask"][..., 0], band, spp, seed)
+        rgba, band_pixels, banded = timings.measure("band", sample_band, rs, camera, rgba, maps["mask"][..., 0], band,
+                                                    spp, seed)
     layers = {"rgb": rgba, **maps}
     denoised = None
     if denoise is not None:
         # On the renderer's own threads: the denoiser runs between two path-traced images.
         denoised = timings.measure("denoise", denoise_example, layers, denoise, render_threads(), example_id)
+        if band is not None and not band.denoised:
+            layers["rgb"] = keep_raw_band(layers["rgb"], rgba, band_pixels)
+            denoised["band"] = "kept raw: the band's pixels are the merged samples, not the denoiser's output"
     meta = {
         "schema_version": schema.SCHEMA_VERSION,
         "example_id": example_id,

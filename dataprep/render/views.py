@@ -43,6 +43,7 @@ class ViewSettings:
     keep_noisy: bool = DenoiseSettings.keep_noisy    # with denoise: keep the raw RGB as the layer rgb_noisy
     band_width: int = BandSettings.width   # px from the silhouette whose pixels get band_spp more samples
     band_spp: int = BandSettings.spp       # extra samples per band pixel (dataprep.render.band)
+    band_denoised: bool = BandSettings.denoised  # with denoise: the band takes the denoiser's output, not its raw samples
 
     @property
     def denoise_settings(self) -> DenoiseSettings | None:
@@ -50,7 +51,7 @@ class ViewSettings:
 
     @property
     def band_settings(self) -> BandSettings | None:
-        return BandSettings.chosen(self.band_width, self.band_spp)
+        return BandSettings.chosen(self.band_width, self.band_spp, self.band_denoised)
 
 
 def camera_for(scan_radius: float, yaw_deg: float, settings: ViewSettings):

@@ -9,6 +9,7 @@ import pytest
 
 from conftest import coloured_scan, sphere
 from dataprep.checks.verify import check_band, verify_dataset
+from dataprep.format.exr import decode_example
 from dataprep.format.silhouette_band import band_pixels
 from dataprep.inputs.hdri import load_environment
 from dataprep.jobs.spec import JobError, parse_job
@@ -100,8 +101,9 @@ def test_the_same_inputs_give_the_same_bytes_and_the_seed_is_its_own_stream(disc
     first = shade(rs, camera, 4, seed=5)
     runs = [sample_band(rs, camera, first, mask, BandSettings(2, 16), 4, 5) for _ in range(2)]
     assert runs[0][0].tobytes() == runs[1][0].tobytes()
-    assert runs[0][1] == runs[1][1]
-    record = runs[0][1]
+    assert runs[0][2] == runs[1][2]
+    np.testing.assert_array_equal(runs[0][1], band_pixels(mask, first[..., 3], 2))
+    record = runs[0][2]
     assert (record["width"], record["spp"], record["pixels"]) == (2, 16, len(band_pixels(mask, first[..., 3], 2)))
     assert record["seed"] == band_seed(5) != 5
     other = sample_band(rs, camera, first, mask, BandSettings(2, 16), 4, 6)[0]
@@ -116,7 +118,8 @@ def test_job_keys_are_checked_and_recorded():
     assert parse_job({}).fingerprint() == parse_job({"render": {"band_width": 0, "band_spp": 0}}).fingerprint()
     for render, reason in (({"band_width": 3}, "give both"), ({"band_spp": 16}, "give both"),
                            ({"band_width": 2, "band_spp": 32}, r"band_spp \(--band-spp\): spp = 32"),
-                           ({"band_width": -1, "band_spp": 16}, "must not be negative")):
+                           ({"band_width": -1, "band_spp": 16}, "must not be negative"),
+                           ({"band_width": 1, "band_spp": 16, "band_denoised": True}, "needs a band pass and a denoiser")):
         with pytest.raises(JobError, match=reason):
             parse_job({"render": render}, "job.toml")
 
@@ -133,6 +136,16 @@ def test_check_band_recounts_the_band_from_the_layers():
                                                      layers, (1, 16))[0]
     assert "job's band_width, band_spp are 2, 16" in check_band(good, layers, (2, 16))[0]
     assert "render.band is null" in check_band({"render": {"band": None}}, layers, (1, 16))[0]
+    # Kept raw under a denoiser: the band must equal the raw RGB.
+    noisy = rgb.copy()
+    layers["rgb_noisy"] = noisy
+    kept = {"render": {"denoise": {"denoiser": "oidn"}, "band": {"width": 1, "spp": 16, "pixels": 20, "denoised": False}}}
+    assert check_band(kept, layers, (1, 16)) == []
+    noisy[3, 5, 0] = 0.25   # a band pixel (row 3 is the block's edge)
+    assert "rgb differs from rgb_noisy at band pixel (row 3, column 5)" in check_band(kept, layers, (1, 16))[0]
+    noisy[3, 5, 0] = 0.0
+    noisy[5, 5, 0] = 0.25   # inside the band's ring: the denoiser's
+    assert check_band(kept, layers, (1, 16)) == []
     assert check_band({"render": {"band": None}}, layers, (0, 0)) == []
 
 
@@ -153,7 +166,16 @@ def test_a_band_sampled_denoised_job_renders_and_verifies(tmp_path):
     for meta in metas:
         band = meta["render"]["band"]
         assert (band["width"], band["spp"], band["seed"]) == (2, 16, band_seed(meta["seed"] & 0xFFFFFFFF))
-        assert band["pixels"] > 0 and meta["render"]["denoise"]["denoiser"] == "oidn"
+        assert band["pixels"] > 0 and meta["render"]["denoise"]["denoiser"] == "oidn" and band["denoised"] is False
+    # The band kept raw: there rgb is rgb_noisy bit for bit, elsewhere the denoiser's output.
+    with tarfile.open(next((tmp_path / "ds").glob("*.tar"))) as tar:
+        exr = next(m for m in tar.getmembers() if m.name.endswith(".exr"))
+        layers = decode_example(tar.extractfile(exr).read(), exr.name)
+    pixels = band_pixels(layers["mask"][..., 0], layers["rgb"][..., 3], 2)
+    rgb, noisy = layers["rgb"].reshape(-1, 4), layers["rgb_noisy"].reshape(-1, 4)
+    np.testing.assert_array_equal(rgb[pixels], noisy[pixels])
+    outside = np.setdiff1d(np.flatnonzero(layers["mask"][..., 0].ravel() > 0), pixels)
+    assert (rgb[outside] != noisy[outside]).any()
     # A manifest whose job asks for another band disagrees with every example.
     manifest = tmp_path / "ds" / "manifest.json"
     data = json.loads(manifest.read_text())
