@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/denoise.py                       # 2 scans x 2 HDRIs, 512x512, reference 4096 spp (~15 min)
     .venv/bin/python benchmarks/denoise.py --resolution 128 --reference-spp 1024 --scenes 1 --no-cycles --no-pipeline
     .venv/bin/python benchmarks/denoise.py --json out/bench/denoise.json --figure docs/images/denoise_error_vs_time.png
+    .venv/bin/python benchmarks/denoise.py --replot out/bench/denoise.json       # the band table and the figure again
 
 Scenes: CesiumMan (../shared/assets) and the synthetic person (dataprep.synth.procedural, seed 0), each under
 both bundled HDRIs, one camera at yaw 30 degrees. For each scene:
@@ -41,6 +42,7 @@ from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # peers.py / render_stages.py beside this file
 
+import band_sampling  # noqa: E402
 from dataprep.render.denoise import (covered_box, covered_colour, denoise_rgba, guides_from_maps, oidn_filter,  # noqa: E402
                               oidn_version)
 from dataprep.render.example import Lighting, render_example  # noqa: E402
@@ -291,6 +293,19 @@ def determinism(scene: Scene) -> dict:
             "1_vs_2_threads_identical": runs[1][0] == runs[2][0], "1_vs_2_threads_max_abs_diff": float(np.abs(one - two).max())}
 
 
+def band_image(scene: Scene, band: dict, seed: int, threads: int) -> np.ndarray:
+    """One example's RGB rendered as dataprep renders it with the band setting ``band``."""
+    from dataprep.render.band import BandSettings, keep_raw_band, sample_band
+    rgba = shade(scene.rs, scene.camera, band["spp"], seed)
+    pixels = None
+    if band["band_width"]:
+        rgba, pixels, _ = sample_band(scene.rs, scene.camera, rgba, scene.maps["mask"][..., 0],
+                                      BandSettings(band["band_width"], band["band_spp"]), band["spp"], seed)
+    guides = guides_from_maps(rgba[..., 3], scene.maps["mask"][..., 0], scene.maps["albedo_front"], scene.maps["normal_front"])
+    final = denoise_rgba(rgba, *guides, quality=band["quality"], threads=threads)
+    return final if pixels is None or band["band_denoised"] else keep_raw_band(final, rgba, pixels)
+
+
 def matching_spp(rows: list[dict], target: float) -> dict | None:
     """The cheapest denoised row whose relMSE inside the mask is at most the target."""
     ok = [r for r in rows if r["method"] == "oidn" and r["relmse_mask"] <= target]
@@ -343,14 +358,21 @@ def cycles_at_equal_error(scene: Scene, target: float, reference_spp: int, cache
 
 
 # -------------------------------------------------------------------------------------- pipeline
-def pipeline(chosen_spp: int, views: int) -> dict:
-    """paper_512.toml through dataprep's shard renderer, as it was and at the chosen default."""
+def pipeline(chosen_spp: int | None, band: dict | None, views: int) -> dict:
+    """paper_512.toml through dataprep's shard renderer: raw 64 spp (as it was first), the
+    denoiser alone at ``chosen_spp``, and the band-adaptive setting ``band``."""
     import render_stages
     from dataprep.jobs.spec import load_job
 
     job = load_job(ROOT / "render_jobs" / "paper_512.toml")
-    variants = {"raw 64 spp": dataclasses.replace(job.render, spp=BASELINE_SPP, denoise="none"),
-                f"oidn {chosen_spp} spp": dataclasses.replace(job.render, spp=chosen_spp, denoise="oidn")}
+    plain = dict(denoise="none", band_width=0, band_spp=0, band_denoised=False, denoise_quality="high")
+    variants = {"raw 64 spp": dataclasses.replace(job.render, **{**plain, "spp": BASELINE_SPP})}
+    if chosen_spp:
+        variants[f"oidn {chosen_spp} spp"] = dataclasses.replace(job.render, **{**plain, "spp": chosen_spp, "denoise": "oidn"})
+    if band:
+        variants["band-adaptive"] = dataclasses.replace(
+            job.render, spp=band["spp"], denoise="oidn", denoise_quality=band["quality"], band_width=band["band_width"],
+            band_spp=band["band_spp"], band_denoised=band["band_denoised"] if band["band_width"] else False)
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         folders = {"CesiumMan": ASSETS / "scans" / "CesiumMan",
@@ -386,6 +408,17 @@ def figure(path: Path, results: list[dict], cycles: dict | None) -> None:
             for r in rows:
                 ax.annotate(str(r["spp"]), (r["example_s"], r["relmse_mask"]), fontsize=7, xytext=(3, 3),
                             textcoords="offset points")
+        band = scene.get("band_chosen")
+        if band:
+            rows = [r for r in scene["band"] if (r["band_width"], r["band_spp"], r["quality"], r["band_denoised"]) ==
+                    (band["band_width"], band["band_spp"], band["quality"], band["band_denoised"])]
+            ax.loglog([r["example_s"] for r in rows], [r["relmse_mask"] for r in rows], "D-",
+                      label=f"ours, band {band['band_width']} px +{band['band_spp']} spp + OIDN {band['quality']}")
+            ax.loglog([r["example_s"] for r in rows], [r["relmse_covered"] for r in rows], "D:", mfc="none",
+                      label="the same, over every covered pixel")
+            for r in rows:
+                ax.annotate(str(r["spp"]), (r["example_s"], r["relmse_mask"]), fontsize=7, xytext=(3, -9),
+                            textcoords="offset points")
         if cycles and scene is results[0]:
             for (denoise, adaptive), style, label in (((True, 0.0), "^--", "Cycles + its OIDN"),
                                                       ((True, 0.01), "v--", "Cycles + OIDN, adaptive 0.01"),
@@ -394,10 +427,11 @@ def figure(path: Path, results: list[dict], cycles: dict | None) -> None:
                 rows = [r for r in cycles["rows"] if r["denoise"] == denoise and r["adaptive_threshold"] == adaptive]
                 ax.loglog([r["example_s"] for r in rows], [r["relmse_mask"] for r in rows], style, label=label)
         ax.axhline(scene["baseline_relmse"], color="grey", lw=0.8, ls=":", label="raw 64 spp error")
-        ax.set_title(scene["scene"], fontsize=9)
+        ax.axhline(scene["baseline"]["relmse_covered"], color="grey", lw=0.8, ls="-.", label="raw 64 spp error, covered")
+        ax.set_title(scene["scene"] + (" (held out)" if scene.get("held_out") else ""), fontsize=9)
         ax.xaxis.set_major_formatter(ScalarFormatter())
         ax.xaxis.set_minor_formatter(NullFormatter())
-        ax.set_xlabel("seconds per example\n(ours: RGB + denoiser + maps; Cycles: RGB + passes, written)")
+        ax.set_xlabel("seconds per example\n(ours: RGB + band pass + denoiser + maps; Cycles: RGB + passes, written)")
         ax.set_ylabel("relMSE vs reference, inside the mask")
         ax.grid(True, which="both", lw=0.3)
     axes[0][0].legend(fontsize=7, loc="upper right")
@@ -434,6 +468,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.replot:
         report = json.loads(args.replot.read_text())
+        if "chosen_band" in report:
+            print(band_sampling.grid_table(report["scenes"], " / ".join(HELD_OUT)))
         return figure(args.figure, report["scenes"], report.get("cycles"))
     threads = os.cpu_count()
     seeds = list(range(1, args.seeds + 1))
@@ -456,9 +492,15 @@ def main() -> None:
             match = matching_spp(rows, baseline["relmse_mask"])
             result = {"scene": scene.name, "geometry_s": scene.geometry_s, "encode_s": scene.encode_s, "sweep": rows,
                       "baseline_relmse": baseline["relmse_mask"], "baseline_rgb_s": baseline["rgb_s"],
+                      "baseline": {key: baseline[key] for key in ("relmse_mask", "relmse_covered", "rgb_s")},
+                      "held_out": scene.name == " / ".join(HELD_OUT),
                       "match": match, "rgb_speedup_at_match": baseline["rgb_s"] / match["image_s"] if match else None,
                       "region": region}
+            print(f"  band sweep ({len(band_sampling.finishes()) * len(band_sampling.BASE_SPPS)} settings) ...", flush=True)
+            result["band"] = band_sampling.sweep(scene, ref, masks, seeds, threads, errors, mean_errors)
             if k == 0:
+                result["oidn_costs"] = band_sampling.oidn_costs(scene, 12, threads)
+                result["crop_window"] = band_sampling.crop_window_cost(scene, 12, 120, 1)
                 result["guides"] = guide_study(scene, ref, masks, seeds)
                 result["quality"] = quality_study(scene, ref, masks, seeds, threads)
                 result["determinism"] = determinism(scene)
@@ -483,16 +525,57 @@ def main() -> None:
         def denoised(scene_result, spp):
             return next(r for r in scene_result["sweep"] if r["method"] == "oidn" and r["spp"] == spp)
 
+        tuned = [s for s in report["scenes"] if not s["held_out"]]
         chosen = next((spp for spp in SPPS if all(denoised(s, spp)["relmse_mask"] <= s["baseline_relmse"]
-                                                  for s in report["scenes"])), None)
+                                                  for s in tuned)), None)
         report["chosen_spp"] = chosen
-        ratio = [s["baseline_rgb_s"] / denoised(s, chosen)["image_s"] for s in report["scenes"]] if chosen else []
+        ratio = [s["baseline_rgb_s"] / denoised(s, chosen)["image_s"] for s in tuned] if chosen else []
         report["rgb_speedup_at_chosen"] = ratio
         if chosen:
             print(f"\nchosen default: {chosen} spp + OIDN (the lowest spp of the sweep at which every scene's denoised "
                   f"error is at most its raw {BASELINE_SPP} spp error)")
             print(f"target: denoised RGB at equal error to raw {BASELINE_SPP} spp in <= 1/3 of its RGB seconds: "
                   f"{min(ratio):.2f}x-{max(ratio):.2f}x faster ({'met' if min(ratio) >= 3 else 'NOT met'})")
+
+        band = band_sampling.choose(report["scenes"], " / ".join(HELD_OUT))
+        report["chosen_band"] = band
+        print("\n== band-adaptive sampling (error as a ratio to raw 64 spp's; bold: at most 1 on every scene it is chosen on)")
+        print(band_sampling.grid_table(report["scenes"], " / ".join(HELD_OUT)))
+        first_costs = first["oidn_costs"]
+        print("denoiser costs (" + first["scene"] + ", 12 spp): " + ", ".join(f"{k} {v:.4f}" for k, v in first_costs.items()))
+        crop = first["crop_window"]
+        print(f"band pass as one ray batch {crop['batch_s']:.3f} s for {crop['band_pixels']} pixels; as crop windows "
+              f"{crop['tiles']} tiles of {crop['tile']} px, {crop['crop_s_per_tile']:.2f} s each, {crop['crop_s']:.1f} s "
+              f"({crop['tile_pixels'] / max(crop['band_pixels'], 1):.1f}x the pixels)")
+        if band is None:
+            print("no band setting of the grid reaches raw 64 spp's error inside the mask and over every covered pixel "
+                  "on every scene")
+        else:
+            print(f"chosen: {band_sampling.label(band_sampling.row_for(first, band))} (the cheapest setting whose error inside "
+                  f"the mask and over every covered pixel is at most raw {BASELINE_SPP} spp's on every scene but the held-out one)")
+            for s in report["scenes"]:
+                row = band_sampling.row_for(s, band)
+                s["band_chosen"] = row
+                s["band_rgb_speedup"] = s["baseline_rgb_s"] / row["image_s"]
+                print(f"  {s['scene']}{' (held out)' if s['held_out'] else ''}: mask {row['relmse_mask'] / s['baseline']['relmse_mask']:.2f}x, "
+                      f"covered {row['relmse_covered'] / s['baseline']['relmse_covered']:.2f}x raw {BASELINE_SPP}'s; "
+                      f"{row['rgb_s']:.3f} + {row['band_s']:.3f} + {row['denoise_s']:.3f} s = {row['image_s']:.3f} s vs "
+                      f"{s['baseline_rgb_s']:.3f} s: {s['band_rgb_speedup']:.2f}x")
+            speed = [s["band_rgb_speedup"] for s in tuned]
+            print(f"target: equal relMSE to raw {BASELINE_SPP} spp inside the mask and over every covered pixel at <= 1/3 of its "
+                  f"RGB seconds: {min(speed):.2f}x-{max(speed):.2f}x ({'met' if min(speed) >= 3 else 'NOT met'})")
+            for s, scene in zip(report["scenes"], scenes):
+                ref = reference(scene, args.reference_spp, args.cache)
+                images = {"raw 64 spp": shade(scene.rs, scene.camera, BASELINE_SPP, 1)}
+                if chosen:
+                    rgba = shade(scene.rs, scene.camera, chosen, 1)
+                    guides = guides_from_maps(rgba[..., 3], scene.maps["mask"][..., 0], scene.maps["albedo_front"],
+                                              scene.maps["normal_front"])
+                    images[f"{chosen} spp + OIDN"] = denoise_rgba(rgba, *guides, threads=threads)
+                images["chosen band + OIDN"] = band_image(scene, band, 1, threads)
+                s["distance_profile"] = band_sampling.distance_profile(scene, ref, images)
+                print(f"\nrelMSE by distance from the silhouette, {s['scene']} (seed 1):\n"
+                      + band_sampling.profile_table(s["distance_profile"]))
 
         scene0 = scenes[0]
         if not args.no_cycles and (ROOT / ".venv-blender" / "bin" / "python").exists():
@@ -502,34 +585,42 @@ def main() -> None:
             best = cycles["best"]
             if best is None:
                 print(f"Cycles reached raw {BASELINE_SPP} spp's error at no setting tried")
-            for label, ours in (("this scene's equal-error point", first["match"]),
-                                ("the chosen default", denoised(first, chosen) if chosen else None)):
+            for label, ours in (("this scene's equal-error point, denoiser alone", first["match"]),
+                                (f"{chosen} spp + OIDN, the denoiser alone on every scene", denoised(first, chosen) if chosen else None),
+                                ("the band-adaptive default", first.get("band_chosen"))):
                 if best and ours:
                     # Cycles' time includes writing its EXR with the passes (peers.py); ours gets its encode.
                     ours = {**ours, "example_s": ours["example_s"] + scene0.encode_s}
                     speed = best["example_s"] / ours["example_s"]
                     report.setdefault("cycles_speedup", {})[label] = speed
-                    print(f"target: >= 4x faster than Cycles per example at equal error ({label}): Cycles {best['spp']} spp "
+                    what = band_sampling.label(ours) if "band_width" in ours else f"{ours['spp']} spp + OIDN"
+                    print(f"target: >= 6x faster than Cycles per example at equal error ({label}): Cycles {best['spp']} spp "
                           f"(denoise {best['denoise']}, adaptive {best['adaptive_threshold']}, with its passes) "
-                          f"{best['example_s']:.3f} s vs ours {ours['spp']} spp + OIDN with all maps, encoded {ours['example_s']:.3f} s: "
-                          f"{speed:.2f}x ({'met' if speed >= 4 else 'NOT met'})")
+                          f"{best['example_s']:.3f} s vs ours {what} with all maps, encoded {ours['example_s']:.3f} s: "
+                          f"{speed:.2f}x ({'met' if speed >= 6 else 'NOT met'})")
         else:
             cycles = None
         if args.figure:
             figure(args.figure, report["scenes"], cycles)
             print(f"figure: {args.figure}")
 
-    if chosen and not args.no_pipeline:
+    if (chosen or band) and not args.no_pipeline:
         print("\n== paper_512.toml through the shard renderer", flush=True)
-        report["pipeline"] = runs = pipeline(chosen, args.pipeline_views)
+        report["pipeline"] = runs = pipeline(chosen, band, args.pipeline_views)
         for name in ("CesiumMan", "synthetic"):
-            before, after = runs[f"raw 64 spp / {name}"], runs[f"oidn {chosen} spp / {name}"]
-            gain = after["examples_per_core_hour"] / before["examples_per_core_hour"]
-            s = after["per_example_s"]
-            geometry_share = s["geometry_alone"] / (s["rgb_alone"] + s["denoise"])  # the RGB now costs both
-            print(f"{name}: {before['examples_per_core_hour']:.0f} -> {after['examples_per_core_hour']:.0f} examples per "
-                  f"core-hour ({gain:.2f}x; target >= 2.5x: {'met' if gain >= 2.5 else 'NOT met'}); geometry maps + mask "
-                  f"{100 * geometry_share:.1f}% of the RGB (path tracing + denoiser; target <= 3%: {'met' if geometry_share <= 0.03 else 'NOT met'})")
+            before = runs[f"raw 64 spp / {name}"]
+            for label in [v for v in (f"oidn {chosen} spp" if chosen else None, "band-adaptive" if band else None) if v]:
+                after = runs[f"{label} / {name}"]
+                gain = after["examples_per_core_hour"] / before["examples_per_core_hour"]
+                s = after["per_example_s"]
+                # The RGB now costs the first pass, the band pass and the denoiser.
+                geometry_share = s["geometry_alone"] / (s["rgb_alone"] + s["band"] + s["denoise"])
+                after["gain"], after["geometry_share"] = gain, geometry_share
+                print(f"{name}, {label}: {before['examples_per_core_hour']:.0f} -> {after['examples_per_core_hour']:.0f} "
+                      f"examples per core-hour ({gain:.2f}x; target >= 2.5x: {'met' if gain >= 2.5 else 'NOT met'}); geometry "
+                      f"maps + mask {100 * geometry_share:.1f}% of the RGB (path tracing + band + denoiser; target <= 3%: "
+                      f"{'met' if geometry_share <= 0.03 else 'NOT met'}); points {1000 * s['points']:.0f} ms, encode "
+                      f"{1000 * s['encode']:.0f} ms per example")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=1, default=str))

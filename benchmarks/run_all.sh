@@ -31,6 +31,7 @@ run denormals
 run watertight
 run points_diet
 run denoise --cache "$OUT/denoise_cache" --figure docs/images/denoise_error_vs_time.png
+run render_throughput --job render_jobs/paper_512.toml --scans 2 --views 4 --workers 1 --compare-raw
 run sampling_strategies --checkpoint "$OUT/train/run_2threads/checkpoint.pt" --shards "$OUT/train/dataset" \
     --key synth_person_v000 --steps 100
 echo "== targets"
