@@ -17,15 +17,17 @@ them, the sample positions drawn by the job's sampler with ``spp`` samples per b
 multijitter stratifies each pixel's samples as in the first pass), seeded with ``band_seed``, a
 stream of its own. Each band pixel's samples are summed in float64 in numpy, in a fixed order:
 with the same inputs and thread count the same bytes (tests/dataprep/render/test_band.py). Written
-by hand: Mitsuba renders whole films or crop windows, and a crop window per band tile recompiles
-its kernels for every offset (measured in benchmarks/denoise.py).
+by hand: Mitsuba renders whole films or crop windows, and Mitsuba 3.9's Python API cannot move a
+film's crop window, so a window per band tile is a new sensor per tile (measured in
+benchmarks/band_sampling.py: 0.72 s per 32-px tile, 48 s for one 512^2 view's 1-px band, which the ray
+batch traces in 0.24 s; the tiles also hold 19.5x the band's pixels).
 
 With a denoiser the band keeps its raw samples (``band_denoised`` false, the default): OIDN filters
 the merged image, and the band's pixels then take back their raw values. Measured on the four
-benchmark scenes (docs/performance.md), a band pixel denoised was 1.3-3x raw 64 spp's error, more
-than its own raw value at 8 + 120 spp: next to the background OIDN keeps the edge but biases it,
+benchmark scenes (docs/performance.md), the silhouette region denoised stayed at 0.69-2.66x raw 64
+spp's error with +120 spp on a 6-px band: next to the background OIDN keeps the edge but biases it,
 so extra samples under the denoiser bought little; kept raw they reduce the band's error as
-1 / spp does.
+1 / spp does (0.44-0.78x raw 64's at 16 + 120 spp on a 1-px band).
 
 The merge is exact for the box filter the films use: a pixel's value is the mean of its samples'
 radiance (0 for a miss) and its alpha the fraction that hit, so the merged pixel is
