@@ -20,9 +20,10 @@ import time
 
 import numpy as np
 
-from dataprep.format.silhouette_band import band_pixels
+from dataprep.format.silhouette_band import band_pixels, distance_from_silhouette
 from dataprep.render.band import band_samples, band_seed, keep_raw_band, merge
-from dataprep.render.denoise import covered_box, covered_colour, denoise_rgba, guides_from_maps
+from dataprep.render.denoise import (DenoiseSettings, covered_box, covered_colour, denoise_example, denoise_rgba,
+                                     guides_from_maps)
 from dataprep.render.shade import shade
 
 BASE_SPPS = (8, 12, 16)
@@ -50,9 +51,10 @@ def _timed(fn, *args, **kwargs):
 
 
 def _finish(image: np.ndarray, maps: dict, pixels, quality: str, band_denoised: bool, threads: int):
-    guides = guides_from_maps(image[..., 3], maps["mask"][..., 0], maps["albedo_front"], maps["normal_front"])
-    denoised = denoise_rgba(image, *guides, quality=quality, threads=threads)
-    return denoised if band_denoised or pixels is None else keep_raw_band(denoised, image, pixels)
+    """The denoiser as render_example runs it, then the band kept raw unless ``band_denoised``."""
+    layers = {**maps, "rgb": image}
+    denoise_example(layers, DenoiseSettings("oidn", quality), threads)
+    return layers["rgb"] if band_denoised or pixels is None else keep_raw_band(layers["rgb"], image, pixels)
 
 
 def sweep(scene, ref: np.ndarray, masks: dict, seeds: list[int], threads: int, errors, mean_errors) -> list[dict]:
@@ -129,10 +131,7 @@ def row_for(result: dict, chosen: dict) -> dict:
 
 def distance_profile(scene, ref: np.ndarray, images: dict[str, np.ndarray]) -> dict:
     """relMSE by chessboard distance from the silhouette (the band's own measure), over covered pixels."""
-    hit = scene.maps["mask"][..., 0] > 0
-    from scipy import ndimage
-
-    distance = ndimage.distance_transform_cdt(np.pad(hit, 1), metric="chessboard")[1:-1, 1:-1]
+    distance = distance_from_silhouette(scene.maps["mask"][..., 0])
     covered = ref[..., 3] > 0
     out = {"pixels": {f"{lo}-{hi}" if hi < 10**6 else f">={lo}": int((covered & (distance >= lo) & (distance <= hi)).sum())
                       for lo, hi in DISTANCE_BINS}}

@@ -293,17 +293,15 @@ def determinism(scene: Scene) -> dict:
             "1_vs_2_threads_identical": runs[1][0] == runs[2][0], "1_vs_2_threads_max_abs_diff": float(np.abs(one - two).max())}
 
 
-def band_image(scene: Scene, band: dict, seed: int, threads: int) -> np.ndarray:
-    """One example's RGB rendered as dataprep renders it with the band setting ``band``."""
-    from dataprep.render.band import BandSettings, keep_raw_band, sample_band
-    rgba = shade(scene.rs, scene.camera, band["spp"], seed)
-    pixels = None
-    if band["band_width"]:
-        rgba, pixels, _ = sample_band(scene.rs, scene.camera, rgba, scene.maps["mask"][..., 0],
-                                      BandSettings(band["band_width"], band["band_spp"]), band["spp"], seed)
-    guides = guides_from_maps(rgba[..., 3], scene.maps["mask"][..., 0], scene.maps["albedo_front"], scene.maps["normal_front"])
-    final = denoise_rgba(rgba, *guides, quality=band["quality"], threads=threads)
-    return final if pixels is None or band["band_denoised"] else keep_raw_band(final, rgba, pixels)
+def band_image(scene: Scene, band: dict, seed: int) -> np.ndarray:
+    """One example's RGB as dataprep renders it (render_example) with the band setting ``band``."""
+    from dataprep.render.band import BandSettings
+    from dataprep.render.denoise import DenoiseSettings
+
+    settings = BandSettings.chosen(band["band_width"], band["band_spp"], band["band_denoised"] if band["band_width"] else False)
+    layers, _ = render_example(scene.rs, scene.scan, scene.environment, scene.camera, Lighting(), spp=band["spp"],
+                               seed=seed, example_id="band", denoise=DenoiseSettings("oidn", band["quality"]), band=settings)
+    return layers["rgb"]
 
 
 def matching_spp(rows: list[dict], target: float) -> dict | None:
@@ -572,7 +570,7 @@ def main() -> None:
                     guides = guides_from_maps(rgba[..., 3], scene.maps["mask"][..., 0], scene.maps["albedo_front"],
                                               scene.maps["normal_front"])
                     images[f"{chosen} spp + OIDN"] = denoise_rgba(rgba, *guides, threads=threads)
-                images["chosen band + OIDN"] = band_image(scene, band, 1, threads)
+                images["chosen band + OIDN"] = band_image(scene, band, 1)
                 s["distance_profile"] = band_sampling.distance_profile(scene, ref, images)
                 print(f"\nrelMSE by distance from the silhouette, {s['scene']} (seed 1):\n"
                       + band_sampling.profile_table(s["distance_profile"]))

@@ -85,17 +85,40 @@ def band_seed(seed: int) -> int:
     return (int(seed) ^ BAND_SEED_XOR) & 0xFFFFFFFF
 
 
-def band_samples(rs: RenderScene, camera: Camera, pixels: np.ndarray, spp: int, seed: int) -> np.ndarray:
-    """(len(pixels), 4) float32: each pixel's mean RGBA over ``spp`` new samples (premultiplied
-    RGB, alpha the fraction of samples that hit), seeded with ``seed`` (already the band's)."""
-    mi = mitsuba()
-    import drjit as dr
+# Lanes (pixels x samples) per kernel launch of the band pass. Each lane leaves 4 float32 outputs in
+# Dr.Jit, their numpy copies and the stacked array (~48 bytes a lane, counted, not measured), so the
+# band of a 4096^2 view at width 3 and +240 spp (~50M lanes) would want ~2.4 GB at once; in launches
+# of at most this many lanes ~200 MB, whatever the resolution. paper_512's band (~0.4M lanes) is one launch.
+MAX_LANES = 1 << 22
 
+
+def band_samples(rs: RenderScene, camera: Camera, pixels: np.ndarray, spp: int, seed: int,
+                 max_lanes: int = MAX_LANES) -> np.ndarray:
+    """(len(pixels), 4) float32: each pixel's mean RGBA over ``spp`` new samples (premultiplied
+    RGB, alpha the fraction of samples that hit), seeded with ``seed`` (already the band's).
+
+    The pixels go in launches of at most ``max_lanes`` lanes (whole pixels each); launch c is
+    seeded with ``chunk_seed(seed, c)``, so launch 0 is the whole band whenever it fits."""
     check_sampler(rs.sampler, spp)
     rs.set_camera(camera)
     pixels = np.asarray(pixels, np.int64)
-    if not len(pixels):
-        return np.zeros((0, 4), np.float32)
+    per_launch = max(1, int(max_lanes) // int(spp))
+    chunks = [_band_launch(rs, camera, pixels[start:start + per_launch], spp, chunk_seed(seed, c))
+              for c, start in enumerate(range(0, len(pixels), per_launch))]
+    return np.concatenate(chunks) if chunks else np.zeros((0, 4), np.float32)
+
+
+def chunk_seed(seed: int, chunk: int) -> int:
+    """The seed of the band pass's launch ``chunk``: the band's own for launch 0; the others a
+    stream apart (the same seed would repeat launch 0's random numbers lane for lane)."""
+    return (int(seed) + 0x6A09E667 * int(chunk)) & 0xFFFFFFFF
+
+
+def _band_launch(rs: RenderScene, camera: Camera, pixels: np.ndarray, spp: int, seed: int) -> np.ndarray:
+    """One kernel launch of the band pass over ``pixels``."""
+    mi = mitsuba()
+    import drjit as dr
+
     scene = rs.mi_scene
     sensor = scene.sensors()[0]
     width, height = camera.width, camera.height

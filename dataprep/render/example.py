@@ -95,9 +95,8 @@ def render_example(rs: RenderScene, scan: Scan, environment: Environment | None,
     if denoise is not None:
         # On the renderer's own threads: the denoiser runs between two path-traced images.
         denoised = timings.measure("denoise", denoise_example, layers, denoise, render_threads(), example_id)
-        if band is not None and not band.denoised:
+        if band is not None and not band.denoised:  # recorded as render.band.denoised
             layers["rgb"] = keep_raw_band(layers["rgb"], rgba, band_pixels)
-            denoised["band"] = "kept raw: the band's pixels are the merged samples, not the denoiser's output"
     meta = {
         "schema_version": schema.SCHEMA_VERSION,
         "example_id": example_id,

@@ -13,7 +13,7 @@ from dataprep.format.exr import decode_example
 from dataprep.format.silhouette_band import band_pixels
 from dataprep.inputs.hdri import load_environment
 from dataprep.jobs.spec import JobError, parse_job
-from dataprep.render.band import BandSettings, band_samples, band_seed, merge, sample_band
+from dataprep.render.band import BandSettings, band_samples, band_seed, chunk_seed, merge, sample_band
 from dataprep.render.cameras import look_at, orthographic
 from dataprep.render.observe import observe
 from dataprep.render.scene import build_scene
@@ -94,6 +94,24 @@ def test_band_samples_estimate_what_mitsubas_render_estimates(tmp_path, sampler)
     rms = lambda images: np.mean([np.sqrt(np.mean((x - reference) ** 2, axis=0)) for x in images], axis=0)  # noqa: E731
     np.testing.assert_allclose(rms(bands), rms(renders), rtol=0.2)  # RGB and alpha
     np.testing.assert_allclose(np.mean(bands, axis=(0, 1)), reference.mean(axis=0), rtol=0.01)
+
+
+def test_a_band_too_large_for_one_launch_goes_in_launches_with_seeds_of_their_own(disc_scene):
+    # Launch 0 keeps the band's seed, so a band that fits one launch is unchanged bit for bit; a
+    # band split into launches of 40 pixels is as close to a converged render as one launch, and
+    # no launch repeats another's random numbers.
+    rs, camera, mask = disc_scene
+    pixels = band_pixels(mask, mask, 3)
+    whole = band_samples(rs, camera, pixels, 64, 7)
+    np.testing.assert_array_equal(band_samples(rs, camera, pixels, 64, 7, max_lanes=64 * len(pixels)), whole)
+    split = band_samples(rs, camera, pixels, 64, 7, max_lanes=64 * 40)
+    assert split.shape == whole.shape and len(pixels) > 3 * 40
+    np.testing.assert_array_equal(split[:40], whole[:40])   # launch 0: the same seed, the same pixels
+    assert chunk_seed(7, 0) == 7 and len({chunk_seed(7, c) for c in range(8)}) == 8
+    reference = band_samples(rs, camera, pixels, 1024, 99)
+    error = lambda x: np.sqrt(np.mean((x - reference) ** 2))  # noqa: E731
+    assert error(split) == pytest.approx(error(whole), rel=0.3)
+    assert not np.array_equal(split[40:], whole[40:])       # later launches: seeds of their own
 
 
 def test_the_same_inputs_give_the_same_bytes_and_the_seed_is_its_own_stream(disc_scene):
@@ -184,6 +202,29 @@ def test_a_band_sampled_denoised_job_renders_and_verifies(tmp_path):
     problems = verify_dataset(tmp_path / "ds").problems
     assert sum("render.band has width 2, spp 16, but the job's band_width, band_spp are 3, 16" in p
                for p in problems) == 2, problems
+
+
+@needs_oidn
+def test_a_lost_band_sampled_shard_renders_again_to_the_same_bytes(tmp_path):
+    # A worker killed mid-shard leaves no shard; the resumed job renders it again, and with a band
+    # pass and a denoiser it converges to the very bytes of the first run.
+    from dataprep.jobs.execute import run_job
+    from dataprep.synth.procedural import write_synth_person
+
+    for k in range(2):
+        write_synth_person(tmp_path / "scans" / f"person{k}", seed=k)
+    job = parse_job({"image": {"resolution": 40}, "camera": {"views_per_scan": 2}, "output": {"examples_per_shard": 2},
+                     "render": {"spp": 4, "band_width": 1, "band_spp": 9, "denoise": "oidn"},
+                     "points": {"surface": 128, "near_per_sigma": 64, "uniform": 32}})
+    out = tmp_path / "ds"
+    assert run_job(job, tmp_path / "scans", None, out, workers=1, progress=False).ok
+    shards = sorted(out.glob("*.tar"))
+    assert len(shards) == 2
+    first = shards[0].read_bytes()
+    shards[0].unlink()
+    assert run_job(job, tmp_path / "scans", None, out, workers=1, progress=False).ok
+    assert shards[0].read_bytes() == first
+    assert verify_dataset(out).ok
 
 
 def test_dataprep_view_takes_the_band_flags_and_refuses_half_of_them(tmp_path, capsys):
